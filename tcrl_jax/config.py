@@ -1,0 +1,194 @@
+"""Typed configuration, named presets, and `key=value` overrides.
+
+The CLI only maps `key=value` onto these dataclasses: `env=hopper` sets
+`env.name` (a section given a bare value sets its `name`), dotted keys set any
+field (`env.num_source_envs=16`), `preset=NAME` applies a named preset before the
+other overrides. Unknown keys and bad values raise `ConfigError` naming what is
+allowed, before anything is built or compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from typing import Any, Sequence
+
+from tcrl_jax.envs import domains as domains_lib
+from tcrl_jax.envs import registry
+
+
+class ConfigError(ValueError):
+    """A configuration key or value that is not allowed."""
+
+
+@dataclasses.dataclass
+class EnvConfig:
+    name: str = "hopper"
+    # The paper's collection batch (D.3): 32 source envs + 8 unauthorized domains x 4.
+    num_source_envs: int = 32
+    num_unauthorized_domains: int = 8
+    envs_per_domain: int = 4
+    episode_length: int = 1000
+
+
+@dataclasses.dataclass
+class DomainConfig:
+    # Parameters a domain string may set: KIND.NAME=VALUE with KIND in mass, inertia,
+    # friction, damping (scales) or size (radius); "" is the source.
+    source: str = ""
+    # "" means the robot's default authorized domain (registry.py).
+    authorized: str = ""
+    # Environment randomization (Algorithm 1), after the paper's D.2.
+    randomize: tuple[str, ...] = domains_lib.KINDS
+    mass_scale: float = 1.5
+    inertia_scale: float = 1.5
+    friction_scale: float = 1.5
+    damping_scale: float = 1.3
+    size_delta: float = 0.02
+
+    def randomization(self) -> domains_lib.Randomization:
+        return domains_lib.Randomization(
+            tuple(self.randomize), self.mass_scale, self.inertia_scale, self.friction_scale,
+            self.damping_scale, self.size_delta)
+
+
+@dataclasses.dataclass
+class Config:
+    preset: str = "paper"
+    seed: int = 0
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    domains: DomainConfig = dataclasses.field(default_factory=DomainConfig)
+
+    def source_domain(self) -> domains_lib.Domain:
+        return domains_lib.Domain.parse(self.env.name, self.domains.source)
+
+    def authorized_domain(self) -> domains_lib.Domain:
+        robot = registry.get_robot(self.env.name)
+        text = self.domains.authorized or ",".join(
+            f"size.{geom}={radius}" for geom, radius in robot.authorized_sizes.items())
+        return domains_lib.Domain.parse(self.env.name, text)
+
+    def validate(self) -> "Config":
+        """Check every value; raise ConfigError naming the first bad one."""
+        if self.preset not in PRESETS:
+            raise ConfigError(f"unknown preset {self.preset!r}; allowed: {sorted(PRESETS)}")
+        if self.env.name not in registry.ROBOTS:
+            raise ConfigError(f"env={self.env.name!r} is not a known environment; allowed: "
+                              f"{sorted(registry.ROBOTS)}")
+        for key in ("num_source_envs", "envs_per_domain", "episode_length"):
+            if getattr(self.env, key) < 1:
+                raise ConfigError(f"env.{key}={getattr(self.env, key)} must be >= 1")
+        if self.env.num_unauthorized_domains < 0:
+            raise ConfigError(f"env.num_unauthorized_domains={self.env.num_unauthorized_domains}"
+                              " must be >= 0")
+        try:
+            source = self.source_domain()
+            authorized = self.authorized_domain()
+            self.domains.randomization().validate(source)
+        except ValueError as error:
+            raise ConfigError(f"domains: {error}") from None
+        if authorized.to_json() == source.to_json():
+            raise ConfigError("domains.authorized equals the source domain; an authorized "
+                              "domain must change at least one parameter")
+        return self
+
+
+# Named presets: overrides applied to the defaults before the user's own.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # Thousands of environments for a GPU.
+    "fast": {"env.num_source_envs": 1024, "env.envs_per_domain": 128},
+    # Seconds on a CPU.
+    "smoke": {"env.num_source_envs": 4, "env.num_unauthorized_domains": 2,
+              "env.envs_per_domain": 2, "env.episode_length": 100},
+}
+
+
+def _fields(obj) -> dict[str, dataclasses.Field]:
+    return {f.name: f for f in dataclasses.fields(obj)}
+
+
+def allowed_keys(config: Config | None = None) -> list[str]:
+    config = config or Config()
+    keys = []
+    for name, value in vars(config).items():
+        if dataclasses.is_dataclass(value):
+            keys += [f"{name}.{sub}" for sub in _fields(value)]
+        else:
+            keys.append(name)
+    return keys
+
+
+def _coerce(key: str, text: str, kind) -> Any:
+    origin = typing.get_origin(kind)
+    if kind is bool:
+        if text.lower() in ("true", "1", "yes"):
+            return True
+        if text.lower() in ("false", "0", "no"):
+            return False
+        raise ConfigError(f"{key}={text!r}: expected true or false")
+    if origin is tuple:
+        return tuple(part for part in text.replace(" ", "").split(",") if part)
+    if kind in (int, float, str):
+        try:
+            return kind(text)
+        except ValueError:
+            raise ConfigError(f"{key}={text!r}: expected {kind.__name__}") from None
+    raise ConfigError(f"{key}: cannot set a field of type {kind}")
+
+
+def _set(config: Config, key: str, text: str) -> None:
+    section_name, _, field_name = key.rpartition(".")
+    target = config
+    if section_name:
+        target = getattr(config, section_name, None)
+        if not dataclasses.is_dataclass(target) or section_name not in _fields(config):
+            raise ConfigError(f"unknown key {key!r}; allowed: {allowed_keys(config)}")
+    elif dataclasses.is_dataclass(getattr(config, key, None)):
+        target, field_name = getattr(config, key), "name"  # env=hopper -> env.name
+        if "name" not in _fields(target):
+            raise ConfigError(f"{key} takes dotted keys: {key}.FIELD=VALUE")
+    if field_name not in _fields(target):
+        raise ConfigError(f"unknown key {key!r}; allowed: {allowed_keys(config)}")
+    kind = typing.get_type_hints(type(target))[field_name]
+    setattr(target, field_name, _coerce(key, text, kind))
+
+
+def parse_overrides(args: Sequence[str]) -> Config:
+    """A validated Config from `key=value` strings (preset first, then the rest in order)."""
+    pairs = []
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"bad argument {arg!r}: expected key=value; allowed keys: "
+                              f"{allowed_keys()}")
+        pairs.append((key.strip(), value.strip()))
+    config = Config()
+    presets = [value for key, value in pairs if key == "preset"]
+    if presets:
+        config.preset = presets[-1]
+        if config.preset not in PRESETS:
+            raise ConfigError(f"unknown preset {config.preset!r}; allowed: {sorted(PRESETS)}")
+        for key, value in PRESETS[config.preset].items():
+            _set(config, key, str(value))
+    for key, value in pairs:
+        if key != "preset":
+            _set(config, key, value)
+    return config.validate()
+
+
+def to_dict(config: Config) -> dict:
+    return dataclasses.asdict(config)
+
+
+def format_config(config: Config) -> str:
+    """The resolved configuration as `key=value` lines, one per field."""
+    lines = []
+    for name, value in vars(config).items():
+        if dataclasses.is_dataclass(value):
+            for sub, sub_value in vars(value).items():
+                shown = ",".join(sub_value) if isinstance(sub_value, tuple) else sub_value
+                lines.append(f"{name}.{sub}={shown}")
+        else:
+            lines.append(f"{name}={value}")
+    return "\n".join(lines)
