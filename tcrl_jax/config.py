@@ -87,7 +87,7 @@ class Config:
             self.domains.randomization().validate(source)
         except ValueError as error:
             raise ConfigError(f"domains: {error}") from None
-        if authorized.to_json() == source.to_json():
+        if domains_lib.same_physics(authorized, source):
             raise ConfigError("domains.authorized equals the source domain; an authorized "
                               "domain must change at least one parameter")
         return self

@@ -94,7 +94,10 @@ class BatchedEnv:
             return getattr(env_in_domain, method)(*args)
 
     def reset(self, key: jax.Array) -> EnvState:
-        keys = jax.random.split(key, self.num_envs)
+        return self.reset_from_keys(jax.random.split(key, self.num_envs))
+
+    def reset_from_keys(self, keys: jax.Array) -> EnvState:
+        """Reset environment i with `keys[i]`."""
         state = jax.vmap(lambda d, k: self._run("reset", d, k))(self.domain_index, keys)
         zeros = jnp.zeros(self.num_envs)
         return EnvState(state, zeros.astype(jnp.int32), zeros)

@@ -138,6 +138,12 @@ def to_params(domain: Domain) -> DomainParams:
     )
 
 
+def same_physics(a: Domain, b: Domain) -> bool:
+    """Whether two domains set every parameter to the same value."""
+    return a.robot == b.robot and all(
+        np.allclose(x, y) for x, y in zip(jax.tree.leaves(to_params(a)), jax.tree.leaves(to_params(b))))
+
+
 def from_params(robot: str, params: DomainParams, tol: float = 1e-9) -> Domain:
     """The `Domain` of one row of arrays; entries equal to the source are omitted."""
     names = model_names(robot)

@@ -1,0 +1,95 @@
+"""The vmapped environment: domains take effect, batching equals one-by-one runs,
+and auto-reset keeps termination, truncation and episode statistics right.
+
+Few compilations: MJX compiles slowly on a CPU, so each test reuses one function.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tcrl_jax.envs import batched, physics
+from tcrl_jax.envs.domains import Domain
+
+DOMAINS = [Domain("hopper"), Domain.parse("hopper", "mass.torso=2.0"),
+           Domain.parse("hopper", "size.thigh_geom=0.10"),
+           Domain.parse("hopper", "friction.foot_geom=0.4,damping.leg_joint=1.3")]
+STEPS = 40
+
+
+@jax.jit
+def run_fixed_actions(env, keys, actions):
+    """Reset env i with keys[i], then apply actions[t] with no reset (long episodes)."""
+    state = env.reset_from_keys(keys)
+
+    def body(state, action):
+        state, transition = env.step(state, action, state)
+        return state, transition
+
+    return jax.lax.scan(body, state, actions)[1]
+
+
+@pytest.fixture(scope="module")
+def mixed_run():
+    env = batched.make_env(DOMAINS, 1, episode_length=10_000)
+    keys = jnp.stack([jax.random.key_data(jax.random.key(5))] * len(DOMAINS))
+    keys = jax.random.wrap_key_data(keys)
+    actions = jax.random.uniform(jax.random.key(6), (STEPS, 1, 3), minval=-1, maxval=1)
+    actions = jnp.repeat(actions, len(DOMAINS), axis=1)  # every env gets the same actions
+    return env, keys, actions, run_fixed_actions(env, keys, actions)
+
+
+def test_domain_parameters_change_the_trajectory(mixed_run):
+    _, _, _, transitions = mixed_run
+    obs = np.asarray(transitions.next_obs)  # [T, domain, obs]
+    np.testing.assert_allclose(np.asarray(transitions.obs)[0, 1:], np.asarray(transitions.obs)[0, :1].repeat(3, 0), atol=1e-6)
+    for other in (1, 2, 3):  # heavier torso, thicker thigh, slippery foot + damping
+        gap = np.abs(obs[-1, other] - obs[-1, 0]).max()
+        assert gap > 1e-2, (DOMAINS[other], gap)
+
+
+def test_batched_rollout_equals_single_domain_rollouts(mixed_run):
+    env, keys, actions, transitions = mixed_run
+    for index in range(len(DOMAINS)):
+        # The same compiled function on a one-domain slice of the batch.
+        single = batched.BatchedEnv(
+            physics.DomainBatch({p: v[index:index + 1] for p, v in env.batch.leaves.items()},
+                                env.batch.robot, 1),
+            jnp.zeros(1, jnp.int32), env.episode_length)
+        alone = run_fixed_actions(single, keys[index:index + 1], actions[:, index:index + 1])
+        for field in ("next_obs", "reward", "terminated"):
+            np.testing.assert_allclose(np.asarray(getattr(alone, field))[:, 0],
+                                       np.asarray(getattr(transitions, field))[:, index],
+                                       rtol=1e-4, atol=1e-4, err_msg=f"{field}, domain {index}")
+
+
+def test_auto_reset_keeps_termination_truncation_and_returns():
+    env = batched.make_mixed_env(DOMAINS[0], DOMAINS[1:], num_source_envs=4,
+                                 envs_per_unauthorized_domain=2, episode_length=25)
+    assert np.asarray(env.domain_index).tolist() == [0] * 4 + [1, 1, 2, 2, 3, 3]
+
+    def policy(obs, key):
+        return jax.random.uniform(key, (obs.shape[0], 3), minval=-1, maxval=1)
+
+    rollout = jax.jit(lambda env, state, key: env.rollout(state, key, policy, 60))
+    state = env.reset(jax.random.key(0))
+    _, tr = rollout(env, state, jax.random.key(1))
+    tr = jax.tree.map(np.asarray, tr)
+    assert tr.truncated.any() and tr.terminated.any()
+    assert not (tr.truncated & tr.terminated).any()
+    np.testing.assert_array_equal(tr.episode_length[tr.truncated], 25)
+    assert (tr.episode_length[tr.terminated] < 25).all()
+    for e in range(env.num_envs):  # a plain loop over each environment's episodes
+        running, length = 0.0, 0
+        for t in range(60):
+            running += tr.reward[t, e]
+            length += 1
+            np.testing.assert_allclose(tr.episode_return[t, e], running, rtol=1e-4, atol=1e-4)
+            assert tr.episode_length[t, e] == length
+            if tr.done[t, e]:
+                running, length = 0.0, 0
+                if t + 1 < 60:  # the next step starts from a fresh state, not next_obs
+                    assert not np.allclose(tr.obs[t + 1, e], tr.next_obs[t, e])
+            elif t + 1 < 60:
+                np.testing.assert_array_equal(tr.obs[t + 1, e], tr.next_obs[t, e])

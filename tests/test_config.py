@@ -1,0 +1,58 @@
+"""key=value parsing onto the typed config, presets, and refusal of bad input."""
+
+import subprocess
+import sys
+
+import pytest
+
+from tcrl_jax import config as config_lib
+from tcrl_jax import train
+
+
+def test_overrides_land_on_typed_fields():
+    config = config_lib.parse_overrides(
+        ["env=walker2d", "seed=3", "env.num_source_envs=16", "domains.mass_scale=1.2",
+         "domains.randomize=mass,size"])
+    assert config.env.name == "walker2d" and config.seed == 3
+    assert config.env.num_source_envs == 16 and config.domains.mass_scale == 1.2
+    assert config.domains.randomize == ("mass", "size")
+    assert config.authorized_domain().size == {"torso_geom": 0.10}
+
+
+def test_preset_applies_first_then_overrides_win():
+    config = config_lib.parse_overrides(["env.num_source_envs=8", "preset=smoke"])
+    assert config.preset == "smoke"
+    assert config.env.num_source_envs == 8  # the user's value, whatever the order
+    assert config.env.episode_length == config_lib.PRESETS["smoke"]["env.episode_length"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["env=hoper"], "env='hoper' is not a known environment.*hopper"),
+    (["preset=huge"], "unknown preset 'huge'.*smoke"),
+    (["env.colour=red"], "unknown key 'env.colour'.*env.num_source_envs"),
+    (["colour=red"], "unknown key 'colour'"),
+    (["seed=one"], "seed='one': expected int"),
+    (["seed"], "expected key=value"),
+    (["env.num_source_envs=0"], "num_source_envs=0 must be >= 1"),
+    (["domains.damping_scale=0.9"], "damping_scale=0.9 must be >= 1"),
+    (["domains.size_delta=0.06"], "size_delta=0.06 makes .* non-positive"),
+    (["domains.authorized=size.torso=0.1"], "unknown sized geom 'torso'"),
+    (["domains.authorized=mass.torso=1"], "equals the source domain"),
+])
+def test_bad_input_is_refused_naming_what_is_allowed(args, message):
+    with pytest.raises(config_lib.ConfigError, match=message):
+        config_lib.parse_overrides(args)
+
+
+def test_cli_prints_the_resolved_config_and_rejects_bad_keys(capsys):
+    assert train.main(["env=hopper", "seed=7"]) == 0
+    out = capsys.readouterr().out
+    assert "env.name=hopper" in out and "seed=7" in out
+    assert train.main(["env.bogus=1"]) == 2
+    assert "unknown key 'env.bogus'" in capsys.readouterr().err
+
+
+def test_module_entry_point_runs():
+    result = subprocess.run([sys.executable, "-m", "tcrl_jax.train", "--help"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and "env=NAME" in result.stdout

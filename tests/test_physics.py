@@ -1,0 +1,72 @@
+"""Domain batches: MuJoCo's own compiler is the reference for every changed field."""
+
+import xml.etree.ElementTree as ElementTree
+
+import mujoco
+import numpy as np
+import pytest
+
+from tcrl_jax.envs import physics
+from tcrl_jax.envs.domains import Domain
+
+
+def _compile_edited_xml(robot: str, geom: str, radius: float) -> mujoco.MjModel:
+    """Edit the radius in the XML text itself and let MuJoCo compile it."""
+    root = ElementTree.fromstring(physics._source_xml(robot))
+    node = next(g for g in root.iter("geom") if g.get("name") == geom)
+    sizes = node.get("size").split()
+    node.set("size", " ".join([repr(radius), *sizes[1:]]))
+    return mujoco.MjModel.from_xml_string(ElementTree.tostring(root, encoding="unicode"))
+
+
+def test_geometry_change_matches_mujoco_compiling_the_edited_xml():
+    batch = physics.build_batch([Domain("hopper"), Domain.parse("hopper", "size.thigh_geom=0.1")])
+    reference = _compile_edited_xml("hopper", "thigh_geom", 0.1)
+    thick = batch.domain_model(1)
+    for field in ("body_mass", "body_inertia", "body_subtreemass", "body_invweight0",
+                  "dof_invweight0", "geom_size", "geom_rbound"):
+        np.testing.assert_allclose(np.asarray(getattr(thick, field)), getattr(reference, field),
+                                   rtol=1e-5, err_msg=field)
+    source = batch.domain_model(0)
+    assert float(thick.body_mass[2]) > 3 * float(source.body_mass[2])  # the thigh
+    # brax's own copies of mass and inertia follow
+    np.testing.assert_allclose(np.asarray(thick.link.inertia.mass), reference.body_mass[1:],
+                               rtol=1e-5)
+
+
+def test_scales_apply_to_compiled_fields_and_derived_constants():
+    domain = Domain.parse("hopper", "mass.torso=2,inertia.leg=0.5,friction.foot_geom=0.7,"
+                                    "damping.foot_joint=1.2")
+    model = physics.build_batch([domain]).domain_model(0)
+    source = physics.compile_domain(Domain("hopper"))
+    np.testing.assert_allclose(np.asarray(model.body_mass), source.body_mass * [1, 2, 1, 1, 1],
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(model.body_inertia)[3], source.body_inertia[3] * 0.5,
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(model.geom_friction)[4],
+                               source.geom_friction[4] * [0.7, 1, 1], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(model.dof_damping)[5], source.dof_damping[5] * 1.2,
+                               rtol=1e-6)
+    # subtree masses: recomputed, equal to a plain loop over the tree
+    mass = np.asarray(model.body_mass)
+    subtree = mass.copy()
+    for body in range(len(mass) - 1, 0, -1):
+        subtree[source.body_parentid[body]] += subtree[body]
+    np.testing.assert_allclose(np.asarray(model.body_subtreemass), subtree, rtol=1e-5)
+
+
+def test_only_differing_leaves_are_batched():
+    batch = physics.build_batch([Domain("hopper"), Domain.parse("hopper", "friction.foot_geom=0.5")])
+    assert sorted(batch.leaves) == [".geom_friction"]
+    assert batch.leaves[".geom_friction"].shape == (2, 5, 3)
+    assert physics.build_batch([Domain("hopper")] * 3).leaves == {}
+    model, in_axes = batch.batched_model()
+    assert in_axes.geom_friction == 0 and in_axes.body_mass is None
+    assert model.geom_friction.shape == (2, 5, 3) and model.body_mass.shape == (5,)
+
+
+def test_domains_of_two_robots_cannot_share_a_batch():
+    with pytest.raises(ValueError, match="different robots.*walker2d"):
+        physics.build_batch([Domain("hopper"), Domain("walker2d")])
+    with pytest.raises(ValueError, match="at least one domain"):
+        physics.build_batch([])
