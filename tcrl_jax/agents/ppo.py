@@ -1,0 +1,236 @@
+"""Pure-functional PPO on any batched environment with `reset` and `rollout`.
+
+One `step(env, state)` = collect `steps_per_collect` transitions (one `lax.scan`
+over the vmapped environments) + GAE + `epochs` passes of shuffled minibatch
+updates (a `lax.scan` over minibatches inside a `lax.scan` over epochs). Defaults
+are those of Tianshou's MuJoCo PPO, which the paper used (D.2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from tcrl_jax.agents import networks
+from tcrl_jax.agents.normalize import RewardScaler, RunningStats
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    total_env_steps: int = 3_000_000
+    steps_per_collect: int = 2048  # transitions per update, over all environments
+    epochs: int = 10  # Tianshou's repeat_per_collect
+    minibatch_size: int = 64
+    learning_rate: float = 3e-4
+    anneal_lr: bool = True  # linear decay to 0 over the run
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    vf_coef: float = 0.25
+    ent_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    normalize_advantages: bool = False
+    recompute_advantages: bool = True  # GAE with the current critic before each epoch
+    normalize_observations: bool = True
+    scale_rewards: bool = True
+    hidden: tuple[int, ...] = (64, 64)
+    init_log_std: float = -0.5
+
+    def validate(self, num_envs: int) -> None:
+        """Raise ValueError naming the first inconsistent value."""
+        for key in ("total_env_steps", "steps_per_collect", "epochs", "minibatch_size"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"ppo.{key}={getattr(self, key)} must be >= 1")
+        if self.steps_per_collect % num_envs:
+            raise ValueError(f"ppo.steps_per_collect={self.steps_per_collect} must be a multiple "
+                             f"of the number of environments ({num_envs})")
+        if self.steps_per_collect % self.minibatch_size:
+            raise ValueError(f"ppo.minibatch_size={self.minibatch_size} must divide "
+                             f"ppo.steps_per_collect={self.steps_per_collect}")
+        for key in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, key) <= 1:
+                raise ValueError(f"ppo.{key}={getattr(self, key)} must be in [0, 1]")
+        if self.learning_rate <= 0 or self.clip_eps <= 0 or self.max_grad_norm <= 0:
+            raise ValueError("ppo.learning_rate, ppo.clip_eps and ppo.max_grad_norm must be > 0")
+
+    @property
+    def num_collects(self) -> int:
+        return max(1, self.total_env_steps // self.steps_per_collect)
+
+
+@struct.dataclass
+class PPOState:
+    params: dict  # {"actor": ..., "critic": ...}
+    opt_state: optax.OptState
+    obs_stats: RunningStats
+    reward_scaler: RewardScaler
+    env_state: object
+    key: jax.Array
+    env_steps: jax.Array
+    collects: jax.Array
+
+
+def gae(rewards, values, next_values, terminated, done, gamma: float, lam: float):
+    """Generalized advantage estimates over [T, N] arrays.
+
+    `next_values` are the critic's values of each step's true next observation, so a
+    truncated step bootstraps from it; a terminated step does not. The recursion
+    stops at every episode end (terminated or truncated).
+    """
+    deltas = rewards + gamma * next_values * (1.0 - terminated) - values
+
+    def backward(advantage, inputs):
+        delta, end = inputs
+        advantage = delta + gamma * lam * (1.0 - end) * advantage
+        return advantage, advantage
+
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]),
+                                 (deltas, done.astype(deltas.dtype)), reverse=True)
+    return advantages, advantages + values
+
+
+def clipped_surrogate(log_prob, old_log_prob, advantage, clip_eps: float):
+    """The PPO clipped objective (to maximize), its mean over the batch."""
+    ratio = jnp.exp(log_prob - old_log_prob)
+    clipped = jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps)
+    return jnp.minimum(ratio * advantage, clipped * advantage).mean(), ratio
+
+
+class PPO:
+    """PPO for one environment layout: networks, optimizer and the pure step."""
+
+    def __init__(self, config: PPOConfig, observation_size: int, action_size: int,
+                 num_envs: int):
+        config.validate(num_envs)
+        self.config = config
+        self.num_envs = num_envs
+        self.observation_size = observation_size
+        self.rollout_length = config.steps_per_collect // num_envs
+        self.num_minibatches = config.steps_per_collect // config.minibatch_size
+        self.actor = networks.Actor(action_size, config.hidden, config.init_log_std)
+        self.critic = networks.Critic(config.hidden)
+        total_updates = config.num_collects * config.epochs * self.num_minibatches
+        schedule = (optax.linear_schedule(config.learning_rate, 0.0, total_updates)
+                    if config.anneal_lr else config.learning_rate)
+        self.optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
+                                     optax.adam(schedule, eps=1e-5))
+
+    # -- pieces -------------------------------------------------------------
+    def init(self, env, key: jax.Array) -> PPOState:
+        actor_key, critic_key, env_key, key = jax.random.split(key, 4)
+        dummy = jnp.zeros((1, self.observation_size))
+        params = {"actor": self.actor.init(actor_key, dummy),
+                  "critic": self.critic.init(critic_key, dummy)}
+        return PPOState(params, self.optimizer.init(params),
+                        RunningStats.create((self.observation_size,)),
+                        RewardScaler.create(self.num_envs), env.reset(env_key), key,
+                        jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
+
+    def normalize(self, obs_stats: RunningStats, obs: jax.Array) -> jax.Array:
+        return obs_stats.normalize(obs) if self.config.normalize_observations else obs
+
+    def policy(self, params, obs_stats: RunningStats, deterministic: bool = False):
+        """(obs, key) -> action in [-1, 1] (the sampled action is clipped, as Tianshou)."""
+
+        def act(obs, key):
+            mean, log_std, _ = self.actor.apply(params["actor"], self.normalize(obs_stats, obs))
+            if deterministic:
+                return jnp.clip(mean, -1, 1)
+            return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+        return act
+
+    def loss(self, params, batch: dict):
+        """PPO loss on a minibatch of normalized observations; returns (loss, metrics)."""
+        config = self.config
+        mean, log_std, _ = self.actor.apply(params["actor"], batch["obs"])
+        log_prob = networks.gaussian_log_prob(mean, log_std, batch["action"])
+        advantage = batch["advantage"]
+        if config.normalize_advantages:
+            advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+        surrogate, ratio = clipped_surrogate(log_prob, batch["log_prob"], advantage,
+                                             config.clip_eps)
+        value = self.critic.apply(params["critic"], batch["obs"])
+        value_loss = jnp.mean((batch["return"] - value) ** 2)
+        entropy = networks.gaussian_entropy(log_std).mean()
+        loss = -surrogate + config.vf_coef * value_loss - config.ent_coef * entropy
+        return loss, {"policy_objective": surrogate, "value_loss": value_loss,
+                      "entropy": entropy, "approx_kl": jnp.mean(batch["log_prob"] - log_prob),
+                      "clip_fraction": jnp.mean(jnp.abs(ratio - 1) > config.clip_eps)}
+
+    def advantages(self, params, batch: dict):
+        values = self.critic.apply(params["critic"], batch["obs"])
+        next_values = self.critic.apply(params["critic"], batch["next_obs"])
+        return gae(batch["reward"], values, next_values, batch["terminated"], batch["done"],
+                   self.config.gamma, self.config.gae_lambda)
+
+    # -- one training iteration ----------------------------------------------
+    def step(self, env, state: PPOState):
+        """Collect one batch and update on it: (state, metrics)."""
+        config = self.config
+        rollout_key, update_key, key = jax.random.split(state.key, 3)
+        env_state, tr = env.rollout(state.env_state, rollout_key,
+                                    self.policy(state.params, state.obs_stats),
+                                    self.rollout_length)
+        done = tr.terminated | tr.truncated
+        scaler = state.reward_scaler
+        if config.scale_rewards:
+            scaler = scaler.update(tr.reward, done, config.gamma)
+        obs = self.normalize(state.obs_stats, tr.obs)  # as the policy saw them
+        mean, log_std, _ = self.actor.apply(state.params["actor"], obs)
+        batch = {"obs": obs, "next_obs": self.normalize(state.obs_stats, tr.next_obs),
+                 "action": tr.action,
+                 "log_prob": networks.gaussian_log_prob(mean, log_std, tr.action),
+                 "reward": scaler.scale(tr.reward) if config.scale_rewards else tr.reward,
+                 "terminated": tr.terminated.astype(jnp.float32), "done": done}
+        params, opt_state, metrics = self.update(state.params, state.opt_state, batch, update_key)
+        obs_stats = state.obs_stats.update(tr.obs) if config.normalize_observations \
+            else state.obs_stats
+        finished = done.sum()
+        metrics.update(
+            episodes=finished,
+            episode_return=jnp.where(finished > 0, (tr.episode_return * done).sum()
+                                     / jnp.maximum(finished, 1), jnp.nan),
+            episode_length=jnp.where(finished > 0, (tr.episode_length * done).sum()
+                                     / jnp.maximum(finished, 1), jnp.nan),
+            reward_mean=tr.reward.mean())
+        env_steps = state.env_steps + config.steps_per_collect
+        metrics["env_steps"] = env_steps
+        return PPOState(params, opt_state, obs_stats, scaler, env_state, key, env_steps,
+                        state.collects + 1), metrics
+
+    def update(self, params, opt_state, batch: dict, key: jax.Array):
+        """`epochs` passes of shuffled minibatch updates; returns mean metrics."""
+        config = self.config
+        fixed_advantages = self.advantages(params, batch)
+
+        def epoch(carry, epoch_key):
+            params, opt_state = carry
+            advantage, returns = (self.advantages(params, batch) if config.recompute_advantages
+                                  else fixed_advantages)
+            flat = {k: batch[k].reshape((-1, *batch[k].shape[2:]))
+                    for k in ("obs", "action", "log_prob")}
+            flat["advantage"], flat["return"] = advantage.reshape(-1), returns.reshape(-1)
+            order = jax.random.permutation(epoch_key, config.steps_per_collect)
+            minibatches = jax.tree.map(
+                lambda x: x[order].reshape((self.num_minibatches, -1, *x.shape[1:])), flat)
+
+            def minibatch(carry, mb):
+                params, opt_state = carry
+                grads, metrics = jax.grad(self.loss, has_aux=True)(params, mb)
+                updates, opt_state = self.optimizer.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), metrics
+
+            return jax.lax.scan(minibatch, (params, opt_state), minibatches)
+
+        (params, opt_state), metrics = jax.lax.scan(
+            epoch, (params, opt_state), jax.random.split(key, config.epochs))
+        return params, opt_state, jax.tree.map(jnp.mean, metrics)
+
+    def steps(self, env, state: PPOState, num_collects: int):
+        """`num_collects` iterations in one `lax.scan` (jit this): metrics stacked."""
+        return jax.lax.scan(lambda s, _: self.step(env, s), state, None, length=num_collects)

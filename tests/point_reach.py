@@ -1,0 +1,57 @@
+"""A tiny pure-JAX task with the BatchedEnv interface, for fast learning tests.
+
+A point on a line moves by 0.1·clip(action) per step toward a random target;
+reward is minus the squared distance after the move; episodes are truncated after
+`episode_length` steps (no termination). It compiles in about a second on a CPU.
+"""
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from tcrl_jax.envs.batched import Transition
+
+
+@struct.dataclass
+class PointState:
+    x: jax.Array
+    target: jax.Array
+    steps: jax.Array
+    episode_return: jax.Array
+
+    @property
+    def obs(self):
+        return jnp.stack([self.x, self.target], -1)
+
+
+@struct.dataclass
+class PointReach:
+    num_envs: int = struct.field(pytree_node=False)
+    episode_length: int = struct.field(pytree_node=False, default=20)
+    observation_size: int = struct.field(pytree_node=False, default=2)
+    action_size: int = struct.field(pytree_node=False, default=1)
+
+    def reset(self, key):
+        x, target = jax.random.uniform(key, (2, self.num_envs), minval=-1, maxval=1)
+        zeros = jnp.zeros(self.num_envs)
+        return PointState(x, target, zeros.astype(jnp.int32), zeros)
+
+    def rollout(self, state, key, policy, num_steps):
+        reset_key, key = jax.random.split(key)
+        fresh = self.reset(reset_key)
+
+        def body(state, step_key):
+            action = policy(state.obs, step_key)
+            x = state.x + 0.1 * jnp.clip(action[:, 0], -1, 1)
+            reward = -((x - state.target) ** 2)
+            steps = state.steps + 1
+            truncated = steps >= self.episode_length
+            nxt = PointState(x, state.target, steps, state.episode_return + reward)
+            tr = Transition(obs=state.obs, action=action, reward=reward, next_obs=nxt.obs,
+                            terminated=jnp.zeros_like(truncated), truncated=truncated,
+                            episode_return=nxt.episode_return, episode_length=steps,
+                            domain_index=jnp.zeros_like(steps))
+            nxt = jax.tree.map(lambda a, b: jnp.where(truncated, a, b), fresh, nxt)
+            return nxt, tr
+
+        return jax.lax.scan(body, state, jax.random.split(key, num_steps))
