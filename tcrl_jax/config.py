@@ -13,6 +13,7 @@ import dataclasses
 import typing
 from typing import Any, Sequence
 
+from tcrl_jax.agents.ppo import PPOConfig
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.envs import registry
 
@@ -56,8 +57,15 @@ class DomainConfig:
 class Config:
     preset: str = "paper"
     seed: int = 0
+    # Where run folders go: RUN_ROOT/<env>-<algo>-seed<seed>-<time>.
+    run_root: str = "runs"
+    # Print the resolved configuration and stop.
+    dry_run: bool = False
+    # Env steps per jitted call between host syncs (progress, metrics, logs).
+    steps_per_log: int = 20480
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     domains: DomainConfig = dataclasses.field(default_factory=DomainConfig)
+    ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
 
     def source_domain(self) -> domains_lib.Domain:
         return domains_lib.Domain.parse(self.env.name, self.domains.source)
@@ -87,6 +95,13 @@ class Config:
             self.domains.randomization().validate(source)
         except ValueError as error:
             raise ConfigError(f"domains: {error}") from None
+        try:
+            self.ppo.validate(self.env.num_source_envs)
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
+        if self.steps_per_log < self.ppo.steps_per_collect:
+            raise ConfigError(f"steps_per_log={self.steps_per_log} must be >= "
+                              f"ppo.steps_per_collect={self.ppo.steps_per_collect}")
         if domains_lib.same_physics(authorized, source):
             raise ConfigError("domains.authorized equals the source domain; an authorized "
                               "domain must change at least one parameter")
@@ -97,10 +112,15 @@ class Config:
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     # Thousands of environments for a GPU.
-    "fast": {"env.num_source_envs": 1024, "env.envs_per_domain": 128},
+    # Untuned starting point: large batches, few epochs, as brax's MJX PPO settings.
+    "fast": {"env.num_source_envs": 2048, "env.envs_per_domain": 256,
+             "ppo.total_env_steps": 20_000_000, "ppo.steps_per_collect": 65536,
+             "ppo.minibatch_size": 8192, "ppo.epochs": 4, "steps_per_log": 655360},
     # Seconds on a CPU.
     "smoke": {"env.num_source_envs": 4, "env.num_unauthorized_domains": 2,
-              "env.envs_per_domain": 2, "env.episode_length": 100},
+              "env.envs_per_domain": 2, "env.episode_length": 100,
+              "ppo.total_env_steps": 2048, "ppo.steps_per_collect": 256,
+              "ppo.minibatch_size": 64, "ppo.epochs": 2, "steps_per_log": 1024},
 }
 
 
@@ -128,7 +148,8 @@ def _coerce(key: str, text: str, kind) -> Any:
             return False
         raise ConfigError(f"{key}={text!r}: expected true or false")
     if origin is tuple:
-        return tuple(part for part in text.replace(" ", "").split(",") if part)
+        item = typing.get_args(kind)[0]
+        return tuple(_coerce(key, part, item) for part in text.replace(" ", "").split(",") if part)
     if kind in (int, float, str):
         try:
             return kind(text)
@@ -187,7 +208,7 @@ def format_config(config: Config) -> str:
     for name, value in vars(config).items():
         if dataclasses.is_dataclass(value):
             for sub, sub_value in vars(value).items():
-                shown = ",".join(sub_value) if isinstance(sub_value, tuple) else sub_value
+                shown = ",".join(map(str, sub_value)) if isinstance(sub_value, tuple) else sub_value
                 lines.append(f"{name}.{sub}={shown}")
         else:
             lines.append(f"{name}={value}")

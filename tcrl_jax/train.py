@@ -2,8 +2,9 @@
 
 It maps `key=value` overrides onto the typed configuration (tcrl_jax.config),
 validates them before anything is built, and prints the resolved configuration.
-The pipeline stages (source PPO, randomization, TCRL training, transfer
-evaluation, report) attach here as they are built.
+Then it runs the pipeline stages built so far (today: `source`, PPO on the
+source domain); randomization, TCRL training, transfer evaluation and the report
+attach here as they are built.
 """
 
 from __future__ import annotations
@@ -44,8 +45,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     print("# resolved configuration")
     print(config_lib.format_config(config))
-    print("# no training stage is implemented yet: this build validates and prints the "
-          "configuration only")
+    if config.dry_run:
+        return 0
+    from tcrl_jax import pipeline  # heavy imports only once the config is valid
+
+    run_dir = pipeline.new_run_dir(config)
+    print(f"# run folder: {run_dir}")
+    print("# stages built so far: source (PPO on the source domain)")
+    summary = pipeline.run_source_stage(config, run_dir)
+    print(f"# source stage done: {summary['env_steps']:,} env steps, final episode return "
+          f"{summary['final_episode_return']:.2f}, {summary['wall_s']} s")
     return 0
 
 

@@ -1,5 +1,7 @@
 """key=value parsing onto the typed config, presets, and refusal of bad input."""
 
+import csv
+import json
 import subprocess
 import sys
 
@@ -32,6 +34,9 @@ def test_preset_applies_first_then_overrides_win():
     (["env.colour=red"], "unknown key 'env.colour'.*env.num_source_envs"),
     (["colour=red"], "unknown key 'colour'"),
     (["seed=one"], "seed='one': expected int"),
+    (["ppo.minibatch_size=100"], "minibatch_size=100 must divide"),
+    (["ppo.steps_per_collect=100"], "multiple of the number of environments"),
+    (["ppo.hidden=64,x"], "ppo.hidden='x': expected int"),
     (["seed"], "expected key=value"),
     (["env.num_source_envs=0"], "num_source_envs=0 must be >= 1"),
     (["domains.damping_scale=0.9"], "damping_scale=0.9 must be >= 1"),
@@ -44,12 +49,29 @@ def test_bad_input_is_refused_naming_what_is_allowed(args, message):
         config_lib.parse_overrides(args)
 
 
-def test_cli_prints_the_resolved_config_and_rejects_bad_keys(capsys):
-    assert train.main(["env=hopper", "seed=7"]) == 0
+def test_cli_prints_the_resolved_config_and_rejects_bad_keys(capsys, tmp_path):
+    assert train.main(["env=hopper", "seed=7", "dry_run=true", f"run_root={tmp_path}"]) == 0
     out = capsys.readouterr().out
     assert "env.name=hopper" in out and "seed=7" in out
-    assert train.main(["env.bogus=1"]) == 2
+    assert train.main(["env.bogus=1", f"run_root={tmp_path}"]) == 2
     assert "unknown key 'env.bogus'" in capsys.readouterr().err
+    assert train.main(["ppo.minibatch_size=100", f"run_root={tmp_path}"]) == 2
+    assert "minibatch_size=100 must divide" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # bad input leaves no run folder behind
+
+
+def test_cli_smoke_run_writes_a_run_folder(tmp_path):
+    """The main job end to end at preset=smoke: PPO on hopper for 2,048 env steps."""
+    assert train.main(["env=hopper", "preset=smoke", f"run_root={tmp_path}"]) == 0
+    (run_dir,) = tmp_path.iterdir()
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["env"]["name"] == "hopper" and saved["preset"] == "smoke"
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [1024, 2048]
+    assert all(float(r["value_loss"]) >= 0 for r in rows)
+    assert any((run_dir / "tensorboard").iterdir())
+    summary = json.loads((run_dir / "source" / "summary.json").read_text())
+    assert summary["env_steps"] == 2048
 
 
 def test_module_entry_point_runs():

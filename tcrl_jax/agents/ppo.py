@@ -19,7 +19,7 @@ from tcrl_jax.agents import networks
 from tcrl_jax.agents.normalize import RewardScaler, RunningStats
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass
 class PPOConfig:
     total_env_steps: int = 3_000_000
     steps_per_collect: int = 2048  # transitions per update, over all environments
