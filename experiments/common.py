@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import os
 import pathlib
 import platform
 import subprocess
@@ -21,7 +22,8 @@ def provenance() -> dict:
         dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
                                     capture_output=True, text=True).stdout.strip())
     except (OSError, subprocess.CalledProcessError):
-        commit, dirty = "unknown", False
+        # The GPU machine gets the working tree without .git: pass TCRL_COMMIT there.
+        commit, dirty = os.environ.get("TCRL_COMMIT", "unknown"), False
     versions = {}
     for module in ("jax", "jaxlib", "mujoco", "brax", "flax", "optax"):
         try:
