@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime
-import json
 import os
 import pathlib
 import platform
@@ -44,11 +43,11 @@ def provenance() -> dict:
 
 
 def write(name: str, payload: dict, out_dir: pathlib.Path | None = None) -> pathlib.Path:
-    """Write results atomically (temp file + rename) as JSON."""
+    """Write results atomically as JSON (the library's own writer)."""
+    from tcrl_jax.pipeline import write_json
+
     out_dir = pathlib.Path(out_dir or RESULTS)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{name}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(payload, indent=2) + "\n")
-    tmp.replace(path)
+    write_json(path, payload)
     return path
