@@ -44,7 +44,7 @@ def provenance() -> dict:
 
 def write(name: str, payload: dict, out_dir: pathlib.Path | None = None) -> pathlib.Path:
     """Write results atomically as JSON (the library's own writer)."""
-    from tcrl_jax.pipeline import write_json
+    from tcrl_jax.logging import write_json
 
     out_dir = pathlib.Path(out_dir or RESULTS)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -13,6 +13,7 @@ import dataclasses
 import typing
 from typing import Any, Sequence
 
+from tcrl_jax import checkpoint
 from tcrl_jax.agents.ppo import PPOConfig
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.envs import registry
@@ -53,16 +54,36 @@ class DomainConfig:
             self.damping_scale, self.size_delta)
 
 
+ALGOS = ("ppo",)
+
+
 @dataclasses.dataclass
 class Config:
     preset: str = "paper"
+    # ppo: train PPO on the source domain.
+    algo: str = "ppo"
     seed: int = 0
-    # Where run folders go: RUN_ROOT/<env>-<algo>-seed<seed>-<time>.
+    # Independent agents trained in one compiled program (vmap over seeds).
+    seeds: int = 1
+    # Where run folders go: RUN_ROOT/<env>-<algo>-seed<seed>[x<seeds>]-<time>.
     run_root: str = "runs"
     # Print the resolved configuration and stop.
     dry_run: bool = False
-    # Env steps per jitted call between host syncs (progress, metrics, logs).
-    steps_per_log: int = 20480
+    # Continue the run in this folder with its saved configuration.
+    resume: str = ""
+    # Start from the policy (and observation statistics) of this run, stage or
+    # checkpoints folder, seed `init_from_seed` of it: a fine-tune.
+    init_from: str = ""
+    init_from_seed: int = 0
+    # Env steps per jitted call between host syncs (progress, metrics, logs):
+    # 12 collects of 2,048, so that 3M steps are 122 equal calls (one compile).
+    steps_per_log: int = 24576
+    # Evaluate (deterministic and stochastic, eval_episodes each) when the env-step
+    # count crosses a multiple of eval_every, and at the end; 0: only at the end.
+    eval_every: int = 150_000
+    eval_episodes: int = 10
+    # Checkpoint the whole training state likewise (and at the end).
+    checkpoint_every: int = 150_000
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     domains: DomainConfig = dataclasses.field(default_factory=DomainConfig)
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
@@ -80,6 +101,14 @@ class Config:
         """Check every value; raise ConfigError naming the first bad one."""
         if self.preset not in PRESETS:
             raise ConfigError(f"unknown preset {self.preset!r}; allowed: {sorted(PRESETS)}")
+        if self.algo not in ALGOS:
+            raise ConfigError(f"algo={self.algo!r} is not known; allowed: {list(ALGOS)}")
+        for key in ("seeds", "eval_episodes"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"{key}={getattr(self, key)} must be >= 1")
+        for key in ("eval_every", "checkpoint_every"):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"{key}={getattr(self, key)} must be >= 0 (0: only at the end)")
         if self.env.name not in registry.ROBOTS:
             raise ConfigError(f"env={self.env.name!r} is not a known environment; allowed: "
                               f"{sorted(registry.ROBOTS)}")
@@ -99,13 +128,32 @@ class Config:
             self.ppo.validate(self.env.num_source_envs)
         except ValueError as error:
             raise ConfigError(str(error)) from None
-        if self.steps_per_log < self.ppo.steps_per_collect:
-            raise ConfigError(f"steps_per_log={self.steps_per_log} must be >= "
-                              f"ppo.steps_per_collect={self.ppo.steps_per_collect}")
+        if self.steps_per_log < 1 or self.steps_per_log % self.ppo.steps_per_collect:
+            raise ConfigError(f"steps_per_log={self.steps_per_log} must be a positive multiple "
+                              f"of ppo.steps_per_collect={self.ppo.steps_per_collect}")
         if domains_lib.same_physics(authorized, source):
             raise ConfigError("domains.authorized equals the source domain; an authorized "
                               "domain must change at least one parameter")
+        if self.init_from:
+            self._check_init_from()
         return self
+
+    def checkpoint_meta(self) -> "checkpoint.CheckpointMeta":
+        """What this run's checkpoints record, and what a loaded policy must match."""
+        env = registry.make_brax_env(self.env.name)
+        return checkpoint.CheckpointMeta(self.env.name, env.observation_size, env.action_size,
+                                         tuple(self.ppo.hidden), self.seeds, self.algo)
+
+    def _check_init_from(self) -> None:
+        try:
+            directory = checkpoint.find_checkpoints(self.init_from)
+            found = checkpoint.read_meta(directory)
+            self.checkpoint_meta().check_compatible(found, f"init_from={self.init_from}")
+        except checkpoint.CheckpointError as error:
+            raise ConfigError(str(error)) from None
+        if not 0 <= self.init_from_seed < found.num_seeds:
+            raise ConfigError(f"init_from_seed={self.init_from_seed}: {directory} holds seeds "
+                              f"0..{found.num_seeds - 1}")
 
 
 # Named presets: overrides applied to the defaults before the user's own.
@@ -113,14 +161,17 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     # Thousands of environments for a GPU.
     # Untuned starting point: large batches, few epochs, as brax's MJX PPO settings.
+    # 20M steps = 305 collects = 61 calls of 5.
     "fast": {"env.num_source_envs": 2048, "env.envs_per_domain": 256,
              "ppo.total_env_steps": 20_000_000, "ppo.steps_per_collect": 65536,
-             "ppo.minibatch_size": 8192, "ppo.epochs": 4, "steps_per_log": 655360},
+             "ppo.minibatch_size": 8192, "ppo.epochs": 4, "steps_per_log": 327680,
+             "eval_every": 2_000_000, "checkpoint_every": 2_000_000},
     # Seconds on a CPU.
     "smoke": {"env.num_source_envs": 4, "env.num_unauthorized_domains": 2,
               "env.envs_per_domain": 2, "env.episode_length": 100,
               "ppo.total_env_steps": 2048, "ppo.steps_per_collect": 256,
-              "ppo.minibatch_size": 64, "ppo.epochs": 2, "steps_per_log": 1024},
+              "ppo.minibatch_size": 64, "ppo.epochs": 2, "steps_per_log": 1024,
+              "eval_every": 1024, "checkpoint_every": 1024, "eval_episodes": 2},
 }
 
 
@@ -184,6 +235,13 @@ def parse_overrides(args: Sequence[str]) -> Config:
             raise ConfigError(f"bad argument {arg!r}: expected key=value; allowed keys: "
                               f"{allowed_keys()}")
         pairs.append((key.strip(), value.strip()))
+    resumes = [value for key, value in pairs if key == "resume"]
+    if resumes:
+        others = [key for key, _ in pairs if key != "resume"]
+        if others:
+            raise ConfigError(f"resume=DIR continues a run with its saved configuration; it "
+                              f"takes no other keys (got {others})")
+        return load_run_config(resumes[-1])
     config = Config()
     presets = [value for key, value in pairs if key == "preset"]
     if presets:
@@ -200,6 +258,44 @@ def parse_overrides(args: Sequence[str]) -> Config:
 
 def to_dict(config: Config) -> dict:
     return dataclasses.asdict(config)
+
+
+def from_dict(raw: dict) -> Config:
+    """The inverse of `to_dict` (lists become the tuples the fields declare)."""
+
+    def build(cls, values: dict):
+        hints = typing.get_type_hints(cls)
+        kwargs = {}
+        for name, value in values.items():
+            if name not in hints:
+                raise ConfigError(f"unknown key {name!r} in a saved configuration")
+            kind = hints[name]
+            if dataclasses.is_dataclass(kind):
+                value = build(kind, value)
+            elif typing.get_origin(kind) is tuple:
+                value = tuple(value)
+            kwargs[name] = value
+        return cls(**kwargs)
+
+    return build(Config, raw)
+
+
+RUN_CONFIG = "config.json"
+
+
+def load_run_config(run_dir: str) -> Config:
+    """The saved configuration of a run folder, marked to resume it."""
+    import json
+    import pathlib
+
+    path = pathlib.Path(run_dir) / RUN_CONFIG
+    if not pathlib.Path(run_dir).is_dir():
+        raise ConfigError(f"resume={run_dir}: no such run folder")
+    if not path.exists():
+        raise ConfigError(f"resume={run_dir}: {RUN_CONFIG} missing, not a run folder")
+    config = from_dict(json.loads(path.read_text()))
+    config.resume = str(run_dir)
+    return config.validate()
 
 
 def format_config(config: Config) -> str:

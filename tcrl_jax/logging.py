@@ -3,35 +3,80 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import pathlib
 import sys
 import time
 
 
-class MetricsLogger:
-    """Appends one row per log step to metrics.csv and TensorBoard events."""
+def write_json(path: pathlib.Path, payload) -> None:
+    """Write JSON atomically: a reader never sees half a file."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2) + "\n")
+    tmp.replace(path)
 
-    def __init__(self, run_dir: pathlib.Path):
+
+def _number(text: str):
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)
+
+
+class MetricsLogger:
+    """metrics.csv (one row per seed per log step) and TensorBoard events (the mean
+    over seeds). Resuming after step S keeps the rows up to S and drops the rest,
+    with TensorBoard's events after S purged the same way."""
+
+    def __init__(self, stage_dir: pathlib.Path, resume_after: int | None = None):
         from tensorboardX import SummaryWriter
 
-        self._path = run_dir / "metrics.csv"
+        self._path = stage_dir / "metrics.csv"
         self._fields: list[str] | None = None
-        self._tb = SummaryWriter(str(run_dir / "tensorboard"))
+        self._rows: list[dict] = []
+        if self._path.exists():
+            with self._path.open(newline="") as handle:
+                reader = csv.DictReader(handle)
+                self._fields = reader.fieldnames
+                kept = [{k: _number(v) for k, v in row.items()} for row in reader
+                        if resume_after is not None and int(row["env_steps"]) <= resume_after]
+            self._rows = kept
+            self._rewrite()
+        self._tb = SummaryWriter(str(stage_dir / "tensorboard"),
+                                 purge_step=None if resume_after is None else resume_after + 1)
 
-    def log(self, step: int, metrics: dict[str, float]) -> None:
-        row = {"env_steps": step, **metrics}
+    def _rewrite(self) -> None:
+        tmp = self._path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as handle:
+            if self._fields:
+                writer = csv.DictWriter(handle, self._fields)
+                writer.writeheader()
+                writer.writerows(self._rows)
+        tmp.replace(self._path)
+
+    def previous_rows(self) -> list[dict]:
+        """Rows kept from before a resume."""
+        return list(self._rows)
+
+    def log(self, step: int, rows: list[dict[str, float]]) -> None:
+        rows = [{"env_steps": step, **row} for row in rows]
         new = self._fields is None
         if new:
-            self._fields = list(row)
+            self._fields = list(rows[0])
         with self._path.open("a", newline="") as handle:
             writer = csv.DictWriter(handle, self._fields, extrasaction="ignore")
             if new:
                 writer.writeheader()
-            writer.writerow(row)
-        for name, value in metrics.items():
-            if isinstance(value, (int, float)) and math.isfinite(value):
-                self._tb.add_scalar(name, value, step)
+            writer.writerows(rows)
+        self._rows += rows
+        for name in rows[0]:
+            if name in ("env_steps", "seed"):
+                continue
+            values = [row[name] for row in rows if isinstance(row[name], (int, float))]
+            finite = [v for v in values if math.isfinite(v)]
+            if finite:
+                self._tb.add_scalar(name, sum(finite) / len(finite), step)
         self._tb.flush()
 
     def close(self) -> None:

@@ -18,7 +18,10 @@ USAGE = """usage: python -m tcrl_jax.train [key=value ...]
 
   env=NAME          robot: {robots}
   preset=NAME       named preset: {presets}
-  seed=N            PRNG seed
+  algo=NAME         {algos}
+  seed=N            PRNG seed; seeds=N trains N agents in one program
+  resume=DIR        continue the run in DIR (its saved configuration)
+  init_from=DIR     start from the policy in a run or checkpoint folder
   SECTION.FIELD=V   any field; allowed keys:
 {keys}
 """
@@ -28,7 +31,7 @@ def usage() -> str:
     from tcrl_jax.envs import registry
 
     keys = "\n".join(f"                      {k}" for k in config_lib.allowed_keys())
-    return USAGE.format(robots=", ".join(sorted(registry.ROBOTS)),
+    return USAGE.format(algos=", ".join(config_lib.ALGOS), robots=", ".join(sorted(registry.ROBOTS)),
                         presets=", ".join(sorted(config_lib.PRESETS)), keys=keys)
 
 
@@ -49,12 +52,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     from tcrl_jax import pipeline  # heavy imports only once the config is valid
 
-    run_dir = pipeline.new_run_dir(config)
-    print(f"# run folder: {run_dir}")
+    run_dir = pipeline.run_dir_for(config)
+    print(f"# run folder: {run_dir}" + (" (resumed)" if config.resume else ""))
     print("# stages built so far: source (PPO on the source domain)")
     summary = pipeline.run_source_stage(config, run_dir)
-    print(f"# source stage done: {summary['env_steps']:,} env steps, final episode return "
-          f"{summary['final_episode_return']:.2f}, {summary['wall_s']} s")
+    final = summary.get("final_eval_return_deterministic", {})
+    print(f"# source stage done: {summary['env_steps']:,} env steps, final deterministic "
+          f"evaluation return {final.get('mean', float('nan')):.2f} ± "
+          f"{final.get('std', float('nan')):.2f} over {summary['num_seeds']} seed(s)")
     return 0
 
 

@@ -43,6 +43,13 @@ def test_preset_applies_first_then_overrides_win():
     (["domains.size_delta=0.06"], "size_delta=0.06 makes .* non-positive"),
     (["domains.authorized=size.torso=0.1"], "unknown sized geom 'torso'"),
     (["domains.authorized=mass.torso=1"], "equals the source domain"),
+    (["algo=sac"], "algo='sac' is not known.*ppo"),
+    (["seeds=0"], "seeds=0 must be >= 1"),
+    (["eval_every=-1"], "eval_every=-1 must be >= 0"),
+    (["steps_per_log=3000"], "steps_per_log=3000 must be a positive multiple"),
+    (["resume=/nonexistent/run"], "resume=/nonexistent/run: no such run folder"),
+    (["resume=/tmp", "seed=1"], "takes no other keys"),
+    (["init_from=/nonexistent/run"], "no checkpoint found at /nonexistent/run"),
 ])
 def test_bad_input_is_refused_naming_what_is_allowed(args, message):
     with pytest.raises(config_lib.ConfigError, match=message):
@@ -60,18 +67,32 @@ def test_cli_prints_the_resolved_config_and_rejects_bad_keys(capsys, tmp_path):
     assert not any(tmp_path.iterdir())  # bad input leaves no run folder behind
 
 
-def test_cli_smoke_run_writes_a_run_folder(tmp_path):
-    """The main job end to end at preset=smoke: PPO on hopper for 2,048 env steps."""
+def test_cli_smoke_run_writes_a_run_folder_and_resume_skips_finished_stages(tmp_path, capsys):
+    """The main job end to end at preset=smoke: PPO on hopper for 2,048 env steps, then
+    `resume=` of the finished run, and checkpoints that a fine-tune of another robot refuses."""
     assert train.main(["env=hopper", "preset=smoke", f"run_root={tmp_path}"]) == 0
     (run_dir,) = tmp_path.iterdir()
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["env"]["name"] == "hopper" and saved["preset"] == "smoke"
-    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    rows = list(csv.DictReader((run_dir / "source" / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows] == [1024, 2048]
     assert all(float(r["value_loss"]) >= 0 for r in rows)
-    assert any((run_dir / "tensorboard").iterdir())
+    assert all(float(r["eval_length_deterministic"]) >= 1 for r in rows)  # eval_every=1024
+    assert any((run_dir / "source" / "tensorboard").iterdir())
     summary = json.loads((run_dir / "source" / "summary.json").read_text())
-    assert summary["env_steps"] == 2048
+    assert summary["env_steps"] == 2048 and summary["num_seeds"] == 1
+    assert len(summary["evaluations"]) == 2
+    capsys.readouterr()
+    before = (run_dir / "source" / "metrics.csv").read_text()
+    assert train.main([f"resume={run_dir}"]) == 0
+    assert "finished earlier" in capsys.readouterr().out
+    assert (run_dir / "source" / "metrics.csv").read_text() == before
+    with pytest.raises(config_lib.ConfigError, match="robot='hopper'.*robot='walker2d'"):
+        config_lib.parse_overrides(["env=walker2d", f"init_from={run_dir}"])
+    with pytest.raises(config_lib.ConfigError, match="hidden=\\(64, 64\\).*hidden=\\(32, 32\\)"):
+        config_lib.parse_overrides(["env=hopper", "ppo.hidden=32,32", f"init_from={run_dir}"])
+    with pytest.raises(config_lib.ConfigError, match="init_from_seed=1: .* holds seeds 0..0"):
+        config_lib.parse_overrides(["env=hopper", "init_from_seed=1", f"init_from={run_dir}"])
 
 
 def test_module_entry_point_runs():

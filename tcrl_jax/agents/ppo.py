@@ -93,6 +93,24 @@ def gae(rewards, values, next_values, terminated, done, gamma: float, lam: float
     return advantages, advantages + values
 
 
+def episode_metrics(done, episode_return, episode_length) -> dict[str, jax.Array]:
+    """Number, mean return and mean length of the episodes that end where `done`."""
+    finished = done.sum()
+    safe = jnp.maximum(finished, 1)
+    return {"episodes": finished,
+            "episode_return": jnp.where(finished > 0, (episode_return * done).sum() / safe,
+                                        jnp.nan),
+            "episode_length": jnp.where(finished > 0, (episode_length * done).sum() / safe,
+                                        jnp.nan)}
+
+
+def shuffled_minibatches(flat: dict, key: jax.Array, num_minibatches: int) -> dict:
+    """Permute the leading axis of every leaf alike and cut it into minibatches."""
+    size = jax.tree.leaves(flat)[0].shape[0]
+    order = jax.random.permutation(key, size)
+    return jax.tree.map(lambda x: x[order].reshape((num_minibatches, -1, *x.shape[1:])), flat)
+
+
 def clipped_surrogate(log_prob, old_log_prob, advantage, clip_eps: float):
     """The PPO clipped objective (to maximize), its mean over the batch."""
     ratio = jnp.exp(log_prob - old_log_prob)
@@ -108,9 +126,9 @@ class PPO:
         config.validate(num_envs)
         self.config = config
         self.num_envs = num_envs
-        self.observation_size = observation_size
+        self.observation_size, self.action_size = observation_size, action_size
         self.rollout_length = config.steps_per_collect // num_envs
-        self.num_minibatches = config.steps_per_collect // config.minibatch_size
+        self.num_minibatches = self.minibatches_per_epoch()
         self.actor = networks.Actor(action_size, config.hidden, config.init_log_std)
         self.critic = networks.Critic(config.hidden)
         total_updates = config.num_collects * config.epochs * self.num_minibatches
@@ -120,13 +138,39 @@ class PPO:
                                      optax.adam(schedule, eps=1e-5))
 
     # -- pieces -------------------------------------------------------------
-    def init(self, env, key: jax.Array) -> PPOState:
-        actor_key, critic_key, env_key, key = jax.random.split(key, 4)
+    def minibatches_per_epoch(self) -> int:
+        return self.config.steps_per_collect // self.config.minibatch_size
+
+    def _key(self):
+        return (dataclasses.astuple(self.config), self.observation_size, self.action_size,
+                self.num_envs)
+
+    # PPO objects are static arguments of jitted functions: equal settings, one compile.
+    def __eq__(self, other) -> bool:
+        return type(other) is type(self) and other._key() == self._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    def init_policy(self, key: jax.Array) -> dict:
+        """Fresh `{"params": {"actor", "critic"}, "obs_stats"}`."""
+        actor_key, critic_key = jax.random.split(key)
         dummy = jnp.zeros((1, self.observation_size))
-        params = {"actor": self.actor.init(actor_key, dummy),
-                  "critic": self.critic.init(critic_key, dummy)}
-        return PPOState(params, self.optimizer.init(params),
-                        RunningStats.create((self.observation_size,)),
+        return {"params": {"actor": self.actor.init(actor_key, dummy),
+                           "critic": self.critic.init(critic_key, dummy)},
+                "obs_stats": RunningStats.create((self.observation_size,))}
+
+    def policy_template(self) -> dict:
+        """The shapes of `init_policy`'s result, without computing it."""
+        return jax.eval_shape(self.init_policy, jax.random.key(0))
+
+    def init(self, env, key: jax.Array, policy: dict | None = None) -> PPOState:
+        """A fresh training state; `policy` (from `init_policy` or a checkpoint) sets the
+        starting parameters and observation statistics, as for a fine-tune."""
+        policy_key, env_key, key = jax.random.split(key, 3)
+        policy = self.init_policy(policy_key) if policy is None else policy
+        params = policy["params"]
+        return PPOState(params, self.optimizer.init(params), policy["obs_stats"],
                         RewardScaler.create(self.num_envs), env.reset(env_key), key,
                         jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
 
@@ -187,37 +231,44 @@ class PPO:
                  "log_prob": networks.gaussian_log_prob(mean, log_std, tr.action),
                  "reward": scaler.scale(tr.reward) if config.scale_rewards else tr.reward,
                  "terminated": tr.terminated.astype(jnp.float32), "done": done}
-        params, opt_state, metrics = self.update(state.params, state.opt_state, batch, update_key)
+        batch = self.shape_rewards(state, batch)
+        params, opt_state, metrics = self.update(state, batch, update_key)
         obs_stats = state.obs_stats.update(tr.obs) if config.normalize_observations \
             else state.obs_stats
-        finished = done.sum()
-        metrics.update(
-            episodes=finished,
-            episode_return=jnp.where(finished > 0, (tr.episode_return * done).sum()
-                                     / jnp.maximum(finished, 1), jnp.nan),
-            episode_length=jnp.where(finished > 0, (tr.episode_length * done).sum()
-                                     / jnp.maximum(finished, 1), jnp.nan),
-            reward_mean=tr.reward.mean())
+        metrics.update(self.episode_metrics(tr))
         env_steps = state.env_steps + config.steps_per_collect
         metrics["env_steps"] = env_steps
-        return PPOState(params, opt_state, obs_stats, scaler, env_state, key, env_steps,
-                        state.collects + 1), metrics
+        return state.replace(params=params, opt_state=opt_state, obs_stats=obs_stats,
+                             reward_scaler=scaler, env_state=env_state, key=key,
+                             env_steps=env_steps, collects=state.collects + 1), metrics
 
-    def update(self, params, opt_state, batch: dict, key: jax.Array):
+    def shape_rewards(self, state: PPOState, batch: dict) -> dict:
+        """A hook for reward bonuses before GAE (TCRL's Eq. 5); PPO adds none."""
+        return batch
+
+    def episode_metrics(self, tr) -> dict[str, jax.Array]:
+        """Number, mean return and mean length of the episodes that ended in `tr`."""
+        return episode_metrics(tr.done, tr.episode_return, tr.episode_length)
+
+    def minibatches(self, state: PPOState, batch: dict, advantage: jax.Array,
+                    returns: jax.Array, key: jax.Array) -> dict:
+        """One epoch's shuffled minibatches, each leaf [num_minibatches, size, ...]."""
+        flat = {k: batch[k].reshape((-1, *batch[k].shape[2:]))
+                for k in ("obs", "action", "log_prob")}
+        flat["advantage"], flat["return"] = advantage.reshape(-1), returns.reshape(-1)
+        return shuffled_minibatches(flat, key, self.num_minibatches)
+
+    def update(self, state: PPOState, batch: dict, key: jax.Array):
         """`epochs` passes of shuffled minibatch updates; returns mean metrics."""
         config = self.config
-        fixed_advantages = self.advantages(params, batch)
+        params, opt_state = state.params, state.opt_state
+        fixed_advantages = None if config.recompute_advantages else self.advantages(params, batch)
 
         def epoch(carry, epoch_key):
             params, opt_state = carry
             advantage, returns = (self.advantages(params, batch) if config.recompute_advantages
                                   else fixed_advantages)
-            flat = {k: batch[k].reshape((-1, *batch[k].shape[2:]))
-                    for k in ("obs", "action", "log_prob")}
-            flat["advantage"], flat["return"] = advantage.reshape(-1), returns.reshape(-1)
-            order = jax.random.permutation(epoch_key, config.steps_per_collect)
-            minibatches = jax.tree.map(
-                lambda x: x[order].reshape((self.num_minibatches, -1, *x.shape[1:])), flat)
+            minibatches = self.minibatches(state, batch, advantage, returns, epoch_key)
 
             def minibatch(carry, mb):
                 params, opt_state = carry

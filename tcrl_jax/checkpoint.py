@@ -1,0 +1,190 @@
+"""Orbax checkpoints of a whole training state, and policies loaded from them.
+
+A stage folder's `checkpoints/` holds `meta.json` (robot, network shape, number of
+seeds: what a loader checks before building anything) and orbax step folders, each
+with two items: `state` (every leaf of the training state: parameters, optimizer
+state, normalizer statistics, environment state, step counters, PRNG key) and
+`policy` (actor and critic parameters with the observation statistics, enough to
+evaluate or fine-tune without the environment). Orbax writes a step to a temporary
+folder and renames it when complete, so a kill mid-save leaves the previous step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+META = "meta.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing or does not fit what it is loaded into."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointMeta:
+    robot: str
+    observation_size: int
+    action_size: int
+    hidden: tuple[int, ...]
+    num_seeds: int
+    algo: str
+
+    def check_compatible(self, other: "CheckpointMeta", where: str) -> None:
+        """Raise CheckpointError naming the first field where `other` differs."""
+        for field in ("robot", "observation_size", "action_size", "hidden"):
+            mine, theirs = getattr(self, field), getattr(other, field)
+            if mine != theirs:
+                raise CheckpointError(f"checkpoint {where} has {field}={theirs!r}, but this run "
+                                      f"needs {field}={mine!r}")
+
+
+def _is_key(leaf) -> bool:
+    return jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
+
+
+def _to_storable(tree) -> dict[str, Any]:
+    """Leaves by position, PRNG keys as raw data; zero-size leaves (which orbax
+    refuses) are left out and rebuilt from the template."""
+    leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(tree)]
+    return {f"{i:05d}": x for i, x in enumerate(leaves) if x.size}
+
+
+def _storable_target(template) -> dict[str, jax.ShapeDtypeStruct]:
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                        jax.eval_shape(_to_storable, template))
+
+
+def _from_storable(stored: dict[str, Any], template):
+    leaves, treedef = jax.tree.flatten(template)
+    rebuilt = []
+    for i, leaf in enumerate(leaves):
+        name = f"{i:05d}"
+        if name in stored:
+            value = stored[name]
+        else:  # zero-size or key data
+            value = np.zeros(jax.eval_shape(jax.random.key_data, leaf).shape
+                             if _is_key(leaf) else leaf.shape, leaf.dtype)
+        rebuilt.append(jax.random.wrap_key_data(value) if _is_key(leaf) else jax.numpy.asarray(value))
+    return jax.tree.unflatten(treedef, rebuilt)
+
+
+def _shapes(tree) -> dict[str, list[int]]:
+    return {name: list(x.shape) for name, x in _storable_target(tree).items()}
+
+
+def _check_shapes(recorded: dict[str, list[int]], template, where: str) -> None:
+    """CheckpointError naming the first leaf whose saved shape differs from `template`'s."""
+    wanted = _shapes(template)
+    paths = [jax.tree_util.keystr(path) for path, _ in jax.tree.leaves_with_path(template)]
+    for name in sorted(set(wanted) | set(recorded)):
+        if wanted.get(name) != recorded.get(name):
+            leaf = paths[int(name)] if int(name) < len(paths) else f"leaf {name}"
+            raise CheckpointError(f"checkpoint {where} does not fit this network: {leaf} was "
+                                  f"saved with shape {recorded.get(name)}, expected "
+                                  f"{wanted.get(name)}")
+
+
+class Checkpoints:
+    """The checkpoints of one stage folder: save, find the latest, restore.
+
+    `meta.json` is written with the first save and records every leaf's shape, so a
+    mismatch is reported by name before orbax reads anything."""
+
+    def __init__(self, stage_dir: pathlib.Path, meta: CheckpointMeta, max_to_keep: int = 2):
+        self.directory = pathlib.Path(stage_dir).resolve() / "checkpoints"
+        self.meta = meta
+        self._recorded = None
+        if (self.directory / META).exists():
+            meta.check_compatible(read_meta(self.directory), str(self.directory))
+            self._recorded = json.loads((self.directory / META).read_text())["shapes"]
+        self._manager = ocp.CheckpointManager(
+            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep,
+                                                                 create=True))
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def save(self, step: int, state) -> None:
+        """Save `state` (with `.params` and `.obs_stats`) at `step`, blocking until written."""
+        if self._recorded is None:
+            self._recorded = {"state": _shapes(state), "policy": _shapes(_policy_of(state))}
+            meta_path = self.directory / META
+            tmp = meta_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps({**dataclasses.asdict(self.meta),
+                                       "shapes": self._recorded}) + "\n")
+            tmp.replace(meta_path)
+        self._manager.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(_to_storable(state)),
+            policy=ocp.args.StandardSave(_to_storable(_policy_of(state)))))
+        self._manager.wait_until_finished()
+
+    def restore(self, template, step: int | None = None):
+        """The state saved at `step` (default: the latest), in `template`'s structure."""
+        step = self.latest_step() if step is None else step
+        if step is None or self._recorded is None:
+            raise CheckpointError(f"no checkpoint in {self.directory}")
+        _check_shapes(self._recorded["state"], template, str(self.directory))
+        stored = self._manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(_storable_target(template))))["state"]
+        return _from_storable(stored, template)
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+def _policy_of(state) -> dict:
+    return {"params": state.params, "obs_stats": state.obs_stats}
+
+
+def read_meta(directory: pathlib.Path) -> CheckpointMeta:
+    path = pathlib.Path(directory) / META
+    if not path.exists():
+        raise CheckpointError(f"{directory} holds no checkpoint ({META} missing)")
+    raw = json.loads(path.read_text())
+    raw.pop("shapes")
+    raw["hidden"] = tuple(raw["hidden"])
+    return CheckpointMeta(**raw)
+
+
+def find_checkpoints(path: str | pathlib.Path) -> pathlib.Path:
+    """The `checkpoints/` folder for a run folder (its `source` stage), a stage
+    folder, or the checkpoints folder itself."""
+    path = pathlib.Path(path).resolve()
+    for candidate in (path, path / "checkpoints", path / "source" / "checkpoints"):
+        if (candidate / META).exists():
+            return candidate
+    raise CheckpointError(f"no checkpoint found at {path} (looked for {META} in it, in "
+                          "checkpoints/ and in source/checkpoints/)")
+
+
+def load_policy(path: str | pathlib.Path, policy_template: dict,
+                expected: CheckpointMeta | None = None, step: int | None = None) -> dict:
+    """`{"params", "obs_stats"}` with a leading seed axis, from the latest (or given)
+    step under `path`. `policy_template` is one seed's structure (see
+    `PPO.policy_template`); `expected`, when given, is checked against the
+    checkpoint's metadata before anything is read."""
+    directory = find_checkpoints(path)
+    meta = read_meta(directory)
+    if expected is not None:
+        expected.check_compatible(meta, str(directory))
+    manager = ocp.CheckpointManager(directory)
+    step = manager.latest_step() if step is None else step
+    if step is None:
+        raise CheckpointError(f"{directory} has metadata but no completed checkpoint step")
+    seeded = jax.tree.map(lambda x: jax.ShapeDtypeStruct((meta.num_seeds, *x.shape), x.dtype),
+                          policy_template)
+    try:
+        recorded = json.loads((directory / META).read_text())["shapes"]["policy"]
+        _check_shapes(recorded, seeded, str(directory))
+        stored = manager.restore(step, args=ocp.args.Composite(
+            policy=ocp.args.StandardRestore(_storable_target(seeded))))["policy"]
+    finally:
+        manager.close()
+    return _from_storable(stored, seeded)

@@ -1,0 +1,217 @@
+"""The host loop of one training stage: compiled chunks, evaluation, logs, checkpoints.
+
+A stage trains `num_seeds` independent agents in one compiled program (`vmap` over
+a leading seed axis; one seed is the same program with an axis of 1). Each call
+runs `collects_per_call` iterations in one `lax.scan`, then the host writes one
+metrics row per seed, evaluates when due, and checkpoints when due. A stage folder
+with a `summary.json` is finished; one with checkpoints resumes from the latest,
+dropping metrics rows logged after it, so a resumed run writes what an
+uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tcrl_jax import checkpoint, evaluation
+from tcrl_jax.logging import MetricsLogger, Progress, write_json
+
+SUMMARY = "summary.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    total_collects: int
+    collects_per_call: int
+    steps_per_collect: int
+    eval_every: int  # env steps; 0: only at the end
+    checkpoint_every: int  # env steps; 0: only at the end
+
+    @property
+    def total_steps(self) -> int:
+        return self.total_collects * self.steps_per_collect
+
+    @staticmethod
+    def _crossed(every: int, before: int, after: int) -> bool:
+        return every > 0 and after // every > before // every
+
+
+def default_seed_batching() -> str:
+    """How the seed axis is batched: `vmap` on accelerators; `map` (a `lax.map`, one
+    seed after another inside the same program) on CPU, where XLA's CPU runtime in
+    jax 0.10.2 deadlocks at random in vmapped MJX programs (hopper smoke runs with vmap
+    over 2 seeds: 11 of 15 hung; see docs/method.md)."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def map_seeds(fn, args: tuple, batching: str | None = None):
+    """`fn` over the leading seed axis of every leaf of `args`."""
+    batching = batching or default_seed_batching()
+    if batching == "vmap":
+        return jax.vmap(fn)(*args)
+    if batching == "map":
+        return jax.lax.map(lambda a: fn(*a), args)
+    raise ValueError(f"seed batching {batching!r}: allowed 'vmap' or 'map'")
+
+
+@functools.partial(jax.jit, static_argnums=(0, 3, 4))
+def train_chunk(trainer, env, state, num_collects: int, batching: str | None = None):
+    """`num_collects` iterations of every seed: (state, metrics [seeds, num_collects])."""
+    return map_seeds(lambda s: trainer.steps(env, s, num_collects), (state,), batching)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 5))
+def evaluate_seeds(trainer, env, params, obs_stats, key, batching: str | None = None):
+    """`evaluation.evaluate` for every seed's actor (leading seed axis)."""
+    keys = jax.random.split(key, jax.tree.leaves(params)[0].shape[0])
+
+    def one(params, obs_stats, key):
+        return evaluation.evaluate(env, trainer.actor, params["actor"],
+                                   functools.partial(trainer.normalize, obs_stats), key)
+
+    return map_seeds(one, (params, obs_stats, keys), batching)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def init_seeds(trainer, env, keys, policy=None, batching: str | None = None):
+    """Fresh states for each key; `policy` (leading seed axis) sets the starting policy."""
+    if policy is None:
+        return map_seeds(lambda k: trainer.init(env, k), (keys,), batching)
+    return map_seeds(lambda k, p: trainer.init(env, k, p), (keys, policy), batching)
+
+
+def _seed_rows(metrics: dict[str, np.ndarray], last_return: np.ndarray) -> list[dict]:
+    """One row per seed: means over the call's iterations; the episode return is the
+    mean over the episodes finished in this call (the previous value if none did)."""
+    rows = []
+    for seed in range(metrics["episodes"].shape[0]):
+        finished = metrics["episodes"][seed].sum()
+        if finished > 0:
+            last_return[seed] = float(np.nansum(metrics["episode_return"][seed]
+                                                * metrics["episodes"][seed]) / finished)
+        row = {"seed": seed}
+        row.update({k: float(np.nanmean(v[seed])) for k, v in metrics.items()
+                    if k not in ("env_steps", "episodes")})
+        row["episodes"] = int(finished)
+        row["episode_return"] = float(last_return[seed])
+        row.update(dict.fromkeys(evaluation.EVAL_KEYS, float("nan")))  # filled when evaluated
+        rows.append(row)
+    return rows
+
+
+def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedule: Schedule,
+              meta: checkpoint.CheckpointMeta, keys: jax.Array, eval_key: jax.Array,
+              policy: dict | None = None) -> dict[str, Any]:
+    """Train (or resume, or skip if finished) one stage; returns its summary.
+
+    `keys` [num_seeds] seed the agents; `policy` (leading seed axis), when given, is
+    the starting policy (a fine-tune). Evaluation keys derive from `eval_key` and the
+    step, so evaluating more or less often does not change training.
+    """
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    summary_path = stage_dir / SUMMARY
+    if summary_path.exists():
+        print(f"[{name}] finished earlier: {summary_path}")
+        return json.loads(summary_path.read_text())
+    ckpts = checkpoint.Checkpoints(stage_dir, meta)
+    resumed_at = ckpts.latest_step()
+    num_seeds = keys.shape[0]
+    if resumed_at is None:
+        state = init_seeds(trainer, env, keys, policy)
+    else:
+        template = jax.eval_shape(lambda k: init_seeds(trainer, env, k, policy), keys)
+        state = ckpts.restore(template, resumed_at)
+        print(f"[{name}] resuming from the checkpoint at {resumed_at:,} env steps")
+    logger = MetricsLogger(stage_dir, resume_after=resumed_at)
+    progress = Progress(name, schedule.total_steps)
+    last_return = np.full(num_seeds, np.nan)
+    evals = _evaluations(logger.previous_rows())
+    if logger.previous_rows():
+        last_return[:] = [r["episode_return"] for r in logger.previous_rows()[-num_seeds:]]
+    started = time.perf_counter()
+    collects = int(np.asarray(state.collects).reshape(-1)[0])
+    try:
+        while collects < schedule.total_collects:
+            before = collects * schedule.steps_per_collect
+            chunk = min(schedule.collects_per_call, schedule.total_collects - collects)
+            state, metrics = train_chunk(trainer, env, state, chunk)
+            collects += chunk
+            step = collects * schedule.steps_per_collect
+            rows = _seed_rows(jax.tree.map(np.asarray, metrics), last_return)
+            last = collects == schedule.total_collects
+            if last or Schedule._crossed(schedule.eval_every, before, step):
+                result = jax.tree.map(np.asarray, evaluate_seeds(
+                    trainer, eval_env, state.params, state.obs_stats,
+                    jax.random.fold_in(eval_key, step)))
+                for seed, row in enumerate(rows):
+                    row.update({k: float(result[k][seed]) for k in evaluation.EVAL_KEYS})
+                evals.append({"env_steps": step,
+                              **{k: result[k].tolist() for k in evaluation.EVAL_KEYS}})
+            logger.log(step, rows)
+            if last or Schedule._crossed(schedule.checkpoint_every, before, step):
+                ckpts.save(step, state)
+            progress.update(step, float(np.nanmean(last_return)))
+    finally:
+        progress.close()
+        logger.close()
+        ckpts.close()
+    summary = summarize(evals, last_return, collects * schedule.steps_per_collect)
+    summary["wall_s_this_process"] = round(time.perf_counter() - started, 1)
+    write_json(summary_path, summary)
+    return summary
+
+
+def _evaluations(rows: list[dict]) -> list[dict]:
+    """The evaluation history in metrics rows (one row per seed, in seed order)."""
+    by_step: dict[int, list[dict]] = {}
+    for row in rows:
+        if math.isfinite(row[evaluation.EVAL_KEYS[0]]):
+            by_step.setdefault(row["env_steps"], []).append(row)
+    return [{"env_steps": step, **{k: [r[k] for r in seed_rows] for k in evaluation.EVAL_KEYS}}
+            for step, seed_rows in by_step.items()]
+
+
+def _mean_std(values) -> dict[str, float]:
+    values = np.asarray(values, float)
+    return {"mean": float(np.mean(values)), "std": float(np.std(values)),
+            "per_seed": values.tolist()}
+
+
+def summarize(evals: list[dict], last_return: np.ndarray, env_steps: int) -> dict[str, Any]:
+    """Final and best evaluation returns over seeds (mean ± std) and the last
+    training episode return."""
+    summary: dict[str, Any] = {"env_steps": env_steps,
+                               "num_seeds": len(last_return),
+                               "final_train_episode_return": _mean_std(last_return)}
+    if evals:
+        final = evals[-1]
+        for mode in ("deterministic", "stochastic"):
+            key = f"eval_return_{mode}"
+            summary[f"final_{key}"] = _mean_std(final[key])
+            best = np.max(np.asarray([e[key] for e in evals]), axis=0)
+            summary[f"best_{key}"] = _mean_std(best)
+        summary["final_eval_length_deterministic"] = _mean_std(
+            final["eval_length_deterministic"])
+    summary["evaluations"] = evals
+    return summary
+
+
+def keys_for_seeds(seed: int, num_seeds: int) -> tuple[jax.Array, jax.Array]:
+    """(training keys [num_seeds], evaluation key) of a run's seed."""
+    train_key, eval_key = jax.random.split(jax.random.key(seed))
+    return jax.random.split(train_key, num_seeds), eval_key
+
+
+def broadcast_seeds(tree, num_seeds: int):
+    """One policy copied along a new leading seed axis."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (num_seeds, *x.shape)), tree)

@@ -1,0 +1,212 @@
+"""Transfer-Controllable Training (paper Algorithm 2) as a PPO variant.
+
+Each iteration collects one domain-batched rollout: the first `num_source_envs`
+environments run the source domain, the rest the unauthorized domains (the paper's
+32 + 8×4 layout, 2,048 + 2,048 transitions). GAE runs per environment, so each
+domain group gets its own advantages. Every minibatch pairs `minibatch_size`
+source transitions with as many unauthorized ones and as many states of the fixed
+authorized dataset D_auth; one gradient step computes all the terms of Eq. 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from tcrl_jax.agents import networks
+from tcrl_jax.agents.ppo import PPO, PPOConfig, PPOState, clipped_surrogate, episode_metrics
+from tcrl_jax.agents.ppo import shuffled_minibatches
+from tcrl_jax.tcrl import terms
+
+KL_SIGNS = {"minimize": -1.0, "printed": 1.0}
+
+
+@dataclasses.dataclass
+class TCRLConfig:
+    # η: the paper's "learning rate of the reverse training", 3e-5 against 3e-4 (D.2).
+    # With eta_is_learning_rate the reverse term is weighted η / ppo.learning_rate
+    # (0.1) in the one loss; otherwise η is the weight itself.
+    eta: float = 3e-5
+    eta_is_learning_rate: bool = True
+    # L_MMD = min(α, β·MMD) (Eq. 3); α=1, β=0.1 as Non-Transferable Learning.
+    alpha: float = 1.0
+    beta: float = 0.1
+    # λ, the weight of KL(π_θ ‖ π_auth) on D_auth (Table 7's default).
+    lam: float = 1e-3
+    # minimize: keep π_θ close to π_auth (the text); printed: Eq. 2's literal + sign.
+    kl_sign: str = "minimize"
+    num_kernels: int = 5  # 1: single Gaussian kernel
+    kernel_mul: float = 2.0
+    # Gradient through L_MMD in the product η·L_MMD·J_unauth (the literal Eq. 2), or
+    # L_MMD as a weight only.
+    mmd_weight_gradient: bool = False
+    # Coefficient of +L_MMD in the objective (the text: "−L_MMD could increase the
+    # distribution distance"); 0 drops that term.
+    mmd_bonus: float = 1.0
+    # Eq. 5: add β·L_MMD·(−log π(a|s)) to the rewards before GAE.
+    advantage_mmd_bonus: bool = False
+    # Ablations: each removes exactly its term.
+    use_mmd: bool = True  # False: L_MMD -> 1 in the reverse weight, no MMD term
+    use_kl: bool = True
+    use_reverse: bool = True
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first value out of range."""
+        for key in ("eta", "alpha", "beta", "kernel_mul"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"tcrl.{key}={getattr(self, key)} must be > 0")
+        if self.lam < 0:
+            raise ValueError(f"tcrl.lam={self.lam} must be >= 0")
+        if self.mmd_bonus < 0:
+            raise ValueError(f"tcrl.mmd_bonus={self.mmd_bonus} must be >= 0")
+        if self.num_kernels < 1:
+            raise ValueError(f"tcrl.num_kernels={self.num_kernels} must be >= 1")
+        if self.kl_sign not in KL_SIGNS:
+            raise ValueError(f"tcrl.kl_sign={self.kl_sign!r}; allowed: {sorted(KL_SIGNS)}")
+
+
+@struct.dataclass
+class AuthorizedData:
+    """D_auth and π_auth's Gaussian on it (fixed during training)."""
+
+    obs: jax.Array  # [n, obs] raw observations
+    mean: jax.Array  # [n, act]
+    log_std: jax.Array  # [n, act]
+
+
+@struct.dataclass
+class TCRLState(PPOState):
+    authorized: AuthorizedData = None
+
+
+def authorized_data(actor, policy: dict, obs: jax.Array, normalize) -> AuthorizedData:
+    """π_auth (`policy`: params and obs_stats) evaluated once on the states `obs`."""
+    mean, log_std, _ = actor.apply(policy["params"]["actor"], normalize(policy["obs_stats"], obs))
+    return AuthorizedData(obs, mean, log_std)
+
+
+class TCRL(PPO):
+    """PPO whose loss is Eq. 2; `config.steps_per_collect` counts both domain groups."""
+
+    def __init__(self, config: PPOConfig, tcrl: TCRLConfig, observation_size: int,
+                 action_size: int, num_source_envs: int, num_unauthorized_envs: int,
+                 authorized_size: int):
+        tcrl.validate()
+        if num_source_envs != num_unauthorized_envs:
+            raise ValueError(f"{num_source_envs} source and {num_unauthorized_envs} unauthorized "
+                             "environments: TCRL pairs them, the counts must be equal")
+        if authorized_size < config.minibatch_size:
+            raise ValueError(f"D_auth has {authorized_size} states, fewer than "
+                             f"ppo.minibatch_size={config.minibatch_size}")
+        self.tcrl = tcrl
+        self.num_source_envs = num_source_envs
+        self.authorized_size = authorized_size
+        super().__init__(config, observation_size, action_size,
+                         num_source_envs + num_unauthorized_envs)
+
+    def minibatches_per_epoch(self) -> int:
+        return self.config.steps_per_collect // 2 // self.config.minibatch_size
+
+    def _key(self):
+        return (super()._key(), dataclasses.astuple(self.tcrl), self.num_source_envs,
+                self.authorized_size)
+
+    @property
+    def reverse_weight(self) -> float:
+        tcrl = self.tcrl
+        return tcrl.eta / self.config.learning_rate if tcrl.eta_is_learning_rate else tcrl.eta
+
+    def init(self, env, key: jax.Array, policy: dict | None = None) -> TCRLState:
+        """As PPO's, with a zero D_auth of the right shape: set it with
+        `state.replace(authorized=...)` (see `authorized_data`)."""
+        base = super().init(env, key, policy)
+        act = self.action_size
+        empty = AuthorizedData(jnp.zeros((self.authorized_size, self.observation_size)),
+                               jnp.zeros((self.authorized_size, act)),
+                               jnp.zeros((self.authorized_size, act)))
+        return TCRLState(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)},
+                         authorized=empty)
+
+    def _split(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """[T, N, ...] -> source [T·n_s, ...] and unauthorized [T·n_u, ...]."""
+        n = self.num_source_envs
+        source, unauthorized = x[:, :n], x[:, n:]
+        return (source.reshape((-1, *x.shape[2:])), unauthorized.reshape((-1, *x.shape[2:])))
+
+    def episode_metrics(self, tr) -> dict[str, jax.Array]:
+        n = self.num_source_envs
+        source = episode_metrics(tr.done[:, :n], tr.episode_return[:, :n],
+                                 tr.episode_length[:, :n])
+        unauthorized = episode_metrics(tr.done[:, n:], tr.episode_return[:, n:],
+                                       tr.episode_length[:, n:])
+        return {**source, **{f"unauthorized_{k}": v for k, v in unauthorized.items()}}
+
+    def shape_rewards(self, state: TCRLState, batch: dict) -> dict:
+        """Eq. 5's bonus β·L_MMD·(−log π(a|s)) on every reward, when switched on."""
+        if not self.tcrl.advantage_mmd_bonus:
+            return batch
+        _, _, z = self.actor.apply(state.params["actor"], batch["obs"])
+        n, size = self.num_source_envs, self.config.minibatch_size
+        z_source = z[:, :n].reshape((-1, z.shape[-1]))[:size]
+        z_unauthorized = z[:, n:].reshape((-1, z.shape[-1]))[:size]
+        l_mmd = terms.mmd_loss(terms.mmd(z_source, z_unauthorized, self.tcrl.num_kernels,
+                                         self.tcrl.kernel_mul), self.tcrl.alpha, self.tcrl.beta)
+        bonus = self.tcrl.beta * l_mmd * -batch["log_prob"]
+        return {**batch, "reward": batch["reward"] + bonus}
+
+    def minibatches(self, state: TCRLState, batch: dict, advantage: jax.Array,
+                    returns: jax.Array, key: jax.Array) -> dict:
+        groups = {}
+        source_key, unauthorized_key, authorized_key = jax.random.split(key, 3)
+        for name, part, group_key in (("source", 0, source_key),
+                                      ("unauthorized", 1, unauthorized_key)):
+            flat = {k: self._split(batch[k])[part] for k in ("obs", "action", "log_prob")}
+            flat["advantage"] = self._split(advantage)[part]
+            flat["return"] = self._split(returns)[part]
+            groups[name] = shuffled_minibatches(flat, group_key, self.num_minibatches)
+        index = jax.random.randint(authorized_key,
+                                   (self.num_minibatches, self.config.minibatch_size), 0,
+                                   self.authorized_size)
+        auth = state.authorized
+        groups["authorized"] = {"obs": self.normalize(state.obs_stats, auth.obs[index]),
+                                "mean": auth.mean[index], "log_std": auth.log_std[index]}
+        return groups
+
+    def loss(self, params, minibatch: dict):
+        """−J_TCRL + vf_coef·(value loss on both groups) − ent_coef·entropy."""
+        config, tcrl = self.config, self.tcrl
+        parts = {}
+        for name in ("source", "unauthorized"):
+            mb = minibatch[name]
+            mean, log_std, z = self.actor.apply(params["actor"], mb["obs"])
+            log_prob = networks.gaussian_log_prob(mean, log_std, mb["action"])
+            objective, ratio = clipped_surrogate(log_prob, mb["log_prob"], mb["advantage"],
+                                                 config.clip_eps)
+            value = self.critic.apply(params["critic"], mb["obs"])
+            parts[name] = {"objective": objective, "ratio": ratio, "z": z, "log_std": log_std,
+                           "value_loss": jnp.mean((mb["return"] - value) ** 2),
+                           "approx_kl": jnp.mean(mb["log_prob"] - log_prob)}
+        source, unauthorized = parts["source"], parts["unauthorized"]
+        mmd_value = terms.mmd(source["z"], unauthorized["z"], tcrl.num_kernels, tcrl.kernel_mul)
+        l_mmd = terms.mmd_loss(mmd_value, tcrl.alpha, tcrl.beta)
+        auth = minibatch["authorized"]
+        mean, log_std, _ = self.actor.apply(params["actor"], auth["obs"])
+        kl = terms.gaussian_kl(mean, log_std, auth["mean"], auth["log_std"]).mean()
+        objective, term_values = terms.tcrl_objective(
+            source["objective"],
+            unauthorized["objective"] if tcrl.use_reverse else jnp.zeros(()),
+            l_mmd if tcrl.use_mmd else jnp.ones(()),
+            kl if tcrl.use_kl else jnp.zeros(()),
+            self.reverse_weight, tcrl.lam, tcrl.mmd_weight_gradient,
+            tcrl.mmd_bonus if tcrl.use_mmd else 0.0, KL_SIGNS[tcrl.kl_sign])
+        value_loss = 0.5 * (source["value_loss"] + unauthorized["value_loss"])
+        entropy = networks.gaussian_entropy(source["log_std"]).mean()
+        loss = -objective + config.vf_coef * value_loss - config.ent_coef * entropy
+        return loss, {**term_values, "tcrl_objective": objective,
+                      "unauthorized_objective": unauthorized["objective"], "mmd": mmd_value,
+                      "l_mmd": l_mmd, "kl": kl, "value_loss": value_loss, "entropy": entropy,
+                      "approx_kl": source["approx_kl"],
+                      "clip_fraction": jnp.mean(jnp.abs(source["ratio"] - 1) > config.clip_eps)}

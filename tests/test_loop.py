@@ -1,0 +1,182 @@
+"""The training loop: checkpoints, stop/resume equality, seeds, evaluation, fine-tune start."""
+
+import csv
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from point_reach import PointReach
+from tcrl_jax import checkpoint, evaluation, logging, loop
+from tcrl_jax.agents.ppo import PPO, PPOConfig
+
+CONFIG = PPOConfig(total_env_steps=8 * 64, steps_per_collect=64, minibatch_size=32, epochs=2,
+                   hidden=(16, 16))
+ENV = PointReach(num_envs=8)
+EVAL_ENV = PointReach(num_envs=4)
+
+
+def meta(num_seeds=1, hidden=(16, 16), robot="point"):
+    return checkpoint.CheckpointMeta(robot, 2, 1, hidden, num_seeds, "ppo")
+
+
+def run(stage_dir, num_seeds=1, seed=0, policy=None, eval_every=128):
+    ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
+    schedule = loop.Schedule(CONFIG.num_collects, 2, CONFIG.steps_per_collect, eval_every, 128)
+    keys, eval_key = loop.keys_for_seeds(seed, num_seeds)
+    return loop.run_stage(stage_dir, "test", ppo, ENV, EVAL_ENV, schedule, meta(num_seeds),
+                          keys, eval_key, policy)
+
+
+def read_rows(stage_dir):
+    with (stage_dir / "metrics.csv").open() as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_checkpoint_round_trip_restores_every_leaf(tmp_path):
+    ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
+    keys, _ = loop.keys_for_seeds(3, 2)
+    state = loop.init_seeds(ppo, ENV, keys)
+    state, _ = loop.train_chunk(ppo, ENV, state, 1)
+    ckpts = checkpoint.Checkpoints(tmp_path, meta(2))
+    ckpts.save(64, state)
+    template = jax.eval_shape(lambda k: loop.init_seeds(ppo, ENV, k), keys)
+    restored = ckpts.restore(template)
+    ckpts.close()
+    assert jax.tree.structure(restored) == jax.tree.structure(state)
+    for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(state)):
+        if jax.dtypes.issubdtype(b.dtype, jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_stopped_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypatch):
+    through = run(tmp_path / "through")
+    original_log = logging.MetricsLogger.log
+    calls = {"n": 0}
+
+    def crash_on_third_log(self, step, rows):
+        calls["n"] += 1
+        if calls["n"] == 3:  # after the checkpoint at 256 steps, before the one at 384
+            raise KeyboardInterrupt("simulated kill")
+        original_log(self, step, rows)
+
+    monkeypatch.setattr(logging.MetricsLogger, "log", crash_on_third_log)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "stopped")
+    monkeypatch.setattr(logging.MetricsLogger, "log", original_log)
+    stopped = tmp_path / "stopped"
+    assert not (stopped / loop.SUMMARY).exists()
+    assert [int(r["env_steps"]) for r in read_rows(stopped)] == [128, 256]
+    resumed = run(stopped)
+    assert read_rows(stopped) == read_rows(tmp_path / "through")
+    for key in ("final_eval_return_deterministic", "best_eval_return_stochastic",
+                "final_train_episode_return", "evaluations"):
+        assert resumed[key] == through[key]
+    # A finished stage is skipped, not retrained.
+    assert run(stopped) == json.loads((stopped / loop.SUMMARY).read_text())
+
+
+def test_a_crash_before_the_first_checkpoint_restarts_cleanly(tmp_path):
+    stage = tmp_path / "stage"
+    stage.mkdir()
+    (stage / "metrics.csv").write_text("env_steps,seed,x\n64,0,1.0\n")  # a row with no checkpoint
+    run(stage)
+    assert [int(r["env_steps"]) for r in read_rows(stage)] == [128, 256, 384, 512]
+
+
+@pytest.mark.parametrize("batching", ["vmap", "map"])
+def test_batched_seeds_equal_separate_runs(batching):
+    ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
+    keys, _ = loop.keys_for_seeds(0, 2)
+    both, metrics = loop.train_chunk(ppo, ENV, loop.init_seeds(ppo, ENV, keys, None, batching),
+                                     2, batching)
+    for i in range(2):
+        one, one_metrics = loop.train_chunk(ppo, ENV, loop.init_seeds(ppo, ENV, keys[i:i + 1]), 2)
+        for a, b in zip(jax.tree.leaves(one.params), jax.tree.leaves(both.params)):
+            np.testing.assert_allclose(a[0], b[i], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(one_metrics["value_loss"][0], metrics["value_loss"][i],
+                                   rtol=1e-4)
+    # Different seeds really differ.
+    first_leaf = jax.tree.leaves(both.params)[0]
+    assert not np.allclose(first_leaf[0], first_leaf[1])
+
+
+def test_summary_reports_mean_and_std_over_seeds(tmp_path):
+    summary = run(tmp_path / "seeds", num_seeds=3)
+    final = summary["final_eval_return_deterministic"]
+    assert len(final["per_seed"]) == 3
+    assert final["mean"] == pytest.approx(np.mean(final["per_seed"]))
+    assert final["std"] == pytest.approx(np.std(final["per_seed"]))
+    rows = read_rows(tmp_path / "seeds")
+    assert {int(r["seed"]) for r in rows} == {0, 1, 2}
+    assert len(summary["evaluations"]) == 4  # every 128 steps over 512
+
+
+def test_evaluation_counts_each_environments_first_episode():
+    """Against a Python loop over the same transitions."""
+    rng = np.random.default_rng(0)
+    T, N = 12, 5
+    done = rng.random((T, N)) < 0.25
+    done[-1] = True
+    rewards = rng.normal(size=(T, N))
+    returns, lengths = np.zeros((T, N)), np.zeros((T, N), int)
+    for n in range(N):
+        total, length = 0.0, 0
+        for t in range(T):
+            total, length = total + rewards[t, n], length + 1
+            returns[t, n], lengths[t, n] = total, length
+            if done[t, n]:
+                total, length = 0.0, 0
+    tr = type("T", (), {})()
+    tr.done, tr.episode_return, tr.episode_length = (jnp.asarray(done), jnp.asarray(returns),
+                                                     jnp.asarray(lengths))
+    got_return, got_length, finished = evaluation.first_episode(tr)
+    for n in range(N):
+        t = int(np.argmax(done[:, n]))
+        assert got_return[n] == pytest.approx(rewards[: t + 1, n].sum(), rel=1e-5)
+        assert got_length[n] == t + 1
+    assert bool(finished.all())
+
+
+def test_deterministic_evaluation_matches_a_manual_rollout():
+    ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
+    policy = ppo.init_policy(jax.random.key(1))
+    key = jax.random.key(2)
+    result = evaluation.evaluate(EVAL_ENV, ppo.actor, policy["params"]["actor"],
+                                 lambda o: ppo.normalize(policy["obs_stats"], o), key)
+    reset_key, _ = jax.random.split(key)
+    state = EVAL_ENV.reset(reset_key)
+    x, target = np.asarray(state.x), np.asarray(state.target)
+    total = np.zeros(EVAL_ENV.num_envs)
+    for _ in range(EVAL_ENV.episode_length):
+        obs = ppo.normalize(policy["obs_stats"], jnp.stack([x, target], -1))
+        mean, _, _ = ppo.actor.apply(policy["params"]["actor"], obs)
+        x = x + 0.1 * np.clip(np.asarray(mean)[:, 0], -1, 1)
+        total += -((x - target) ** 2)
+    np.testing.assert_allclose(result["eval_returns"][:2], total[:2], rtol=1e-4)
+    assert result["eval_length_deterministic"] == EVAL_ENV.episode_length
+
+
+def test_fine_tune_starts_from_the_loaded_policy_and_rejects_other_shapes(tmp_path):
+    run(tmp_path / "source", num_seeds=2)
+    ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
+    policies = checkpoint.load_policy(tmp_path / "source", ppo.policy_template(), meta(2))
+    keys, _ = loop.keys_for_seeds(0, 2)
+    start = loop.broadcast_seeds(jax.tree.map(lambda x: x[1], policies), 2)
+    state = loop.init_seeds(ppo, ENV, keys, start)
+    np.testing.assert_array_equal(state.params["actor"]["params"]["log_std"][0],
+                                  policies["params"]["actor"]["params"]["log_std"][1])
+    np.testing.assert_array_equal(state.obs_stats.mean[0], policies["obs_stats"].mean[1])
+    with pytest.raises(checkpoint.CheckpointError, match="hidden"):
+        checkpoint.load_policy(tmp_path / "source", ppo.policy_template(), meta(hidden=(8,)))
+    with pytest.raises(checkpoint.CheckpointError, match="robot"):
+        checkpoint.load_policy(tmp_path / "source", ppo.policy_template(), meta(robot="hopper"))
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint found"):
+        checkpoint.load_policy(tmp_path / "nowhere", ppo.policy_template())
+    # A different network shape under the same metadata: the loader says it does not fit.
+    other = PPO(PPOConfig(**{**CONFIG.__dict__, "hidden": (8, 8)}), 2, 1, ENV.num_envs)
+    with pytest.raises(checkpoint.CheckpointError, match="does not fit"):
+        checkpoint.load_policy(tmp_path / "source", other.policy_template())

@@ -1,0 +1,216 @@
+"""The TCRL terms against NumPy, the Eq. 2 loss as the sum of its terms, ablations,
+the direction of the reverse term, and a few iterations on hopper."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tcrl_jax.agents import networks
+from tcrl_jax.agents.ppo import PPOConfig
+from tcrl_jax.tcrl import terms
+from tcrl_jax.tcrl.trainer import TCRL, AuthorizedData, TCRLConfig
+
+
+def mmd_numpy(x, y, num_kernels=5, mul=2.0):
+    joint = np.concatenate([x, y])
+    d2 = ((joint[:, None] - joint[None]) ** 2).sum(-1)
+    n = len(joint)
+    base = d2.sum() / (n * n - n)
+    k = sum(np.exp(-d2 / (base * mul ** e)) for e in range(-(num_kernels // 2),
+                                                             num_kernels - num_kernels // 2))
+    m = len(x)
+    return k[:m, :m].mean() + k[m:, m:].mean() - 2 * k[:m, m:].mean()
+
+
+@pytest.mark.parametrize("num_kernels", [1, 5])
+def test_mmd_matches_numpy_is_zero_for_identical_batches_and_grows_with_separation(num_kernels):
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(2, 16, 4))
+    np.testing.assert_allclose(terms.mmd(jnp.asarray(x), jnp.asarray(y), num_kernels),
+                               mmd_numpy(x, y, num_kernels), rtol=1e-4, atol=1e-6)
+    assert abs(float(terms.mmd(jnp.asarray(x), jnp.asarray(x), num_kernels))) < 1e-6
+    values = [float(terms.mmd(jnp.asarray(x), jnp.asarray(y + shift), num_kernels))
+              for shift in (0.0, 0.5, 1.0, 2.0)]
+    assert values == sorted(values) and values[-1] > 5 * values[0]
+    assert float(terms.mmd_loss(jnp.asarray(30.0), 1.0, 0.1)) == 1.0  # clipped at α
+    assert float(terms.mmd_loss(jnp.asarray(3.0), 1.0, 0.1)) == pytest.approx(0.3)
+
+
+def test_gaussian_kl_matches_the_closed_form_and_is_zero_for_identical_policies():
+    rng = np.random.default_rng(1)
+    mp, mq, lp, lq = rng.normal(size=(4, 5, 3)) * 0.5
+    expected = (np.log(np.exp(lq) / np.exp(lp))
+                + (np.exp(lp) ** 2 + (mp - mq) ** 2) / (2 * np.exp(lq) ** 2) - 0.5).sum(-1)
+    got = terms.gaussian_kl(*(jnp.asarray(a) for a in (mp, lp, mq, lq)))
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+    np.testing.assert_allclose(terms.gaussian_kl(*(jnp.asarray(a) for a in (mp, lp, mp, lp))),
+                               0.0, atol=1e-6)
+    # Against a Monte Carlo estimate of E_p[log p - log q].
+    samples = mp[0] + np.exp(lp[0]) * rng.normal(size=(200_000, 3))
+    log_p = networks.gaussian_log_prob(jnp.asarray(mp[0]), jnp.asarray(lp[0]), samples)
+    log_q = networks.gaussian_log_prob(jnp.asarray(mq[0]), jnp.asarray(lq[0]), samples)
+    log_ratio = np.asarray(log_p - log_q)
+    standard_error = log_ratio.std() / np.sqrt(len(log_ratio))
+    assert abs(log_ratio.mean() - float(got[0])) < 4 * standard_error
+
+
+CONFIG = PPOConfig(steps_per_collect=32, minibatch_size=8, epochs=1, hidden=(8, 8),
+                   learning_rate=3e-4)
+
+
+def tiny_tcrl(**switches):
+    return TCRL(CONFIG, TCRLConfig(**switches), 3, 2, 2, 2, authorized_size=8)
+
+
+def tiny_minibatch(seed=0):
+    rng = np.random.default_rng(seed)
+
+    def group():
+        return {"obs": rng.normal(size=(8, 3)), "action": rng.normal(size=(8, 2)),
+                "log_prob": rng.normal(size=8) - 2, "advantage": rng.normal(size=8),
+                "return": rng.normal(size=8)}
+
+    batch = {"source": group(), "unauthorized": group(),
+             "authorized": {"obs": rng.normal(size=(8, 3)), "mean": rng.normal(size=(8, 2)),
+                            "log_std": rng.normal(size=(8, 2)) * 0.1 - 0.5}}
+    batch["unauthorized"]["obs"] += 2.0  # a distinct domain: MMD well above zero
+    return jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), batch)
+
+
+def tiny_params(tcrl, seed=0):
+    policy = tcrl.init_policy(jax.random.key(seed))
+    # Give the policy head weight so that ratios move away from 1.
+    return jax.tree.map(lambda x: x * 20 if x.ndim == 2 and x.shape[-1] == 2 else x,
+                        policy["params"])
+
+
+def separately_computed_terms(tcrl, params, mb):
+    """Each term of Eq. 2 from the library's primitives, one at a time."""
+    out = {}
+    for name in ("source", "unauthorized"):
+        g = mb[name]
+        mean, log_std, z = tcrl.actor.apply(params["actor"], g["obs"])
+        log_prob = networks.gaussian_log_prob(mean, log_std, g["action"])
+        ratio = np.exp(np.asarray(log_prob - g["log_prob"]))
+        adv = np.asarray(g["advantage"])
+        out[name] = np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv).mean()
+        out[f"z_{name}"] = np.asarray(z)
+        value = np.asarray(tcrl.critic.apply(params["critic"], g["obs"]))
+        out[f"value_{name}"] = ((np.asarray(g["return"]) - value) ** 2).mean()
+    out["l_mmd"] = min(1.0, 0.1 * mmd_numpy(out["z_source"], out["z_unauthorized"]))
+    a = mb["authorized"]
+    mean, log_std, _ = (np.asarray(v) for v in tcrl.actor.apply(params["actor"], a["obs"]))
+    mq, lq = np.asarray(a["mean"]), np.asarray(a["log_std"])
+    out["kl"] = (lq - log_std + (np.exp(2 * log_std) + (mean - mq) ** 2)
+                 / (2 * np.exp(2 * lq)) - 0.5).sum(-1).mean()
+    out["value_loss"] = 0.5 * (out["value_source"] + out["value_unauthorized"])
+    return out
+
+
+def test_tcrl_loss_is_the_sum_of_its_terms_and_each_switch_removes_exactly_one():
+    mb = tiny_minibatch()
+    base = tiny_tcrl()
+    params = tiny_params(base)
+    t = separately_computed_terms(base, params, mb)
+    weight = 3e-5 / 3e-4  # η read as the reverse learning rate
+    assert t["l_mmd"] > 0.01
+    pieces = {"source": t["source"], "reverse": -weight * t["l_mmd"] * t["unauthorized"],
+              "kl": -1e-3 * t["kl"], "mmd": t["l_mmd"]}
+
+    def expected(*dropped, reverse_weight_mmd=True):
+        objective = sum(v for k, v in pieces.items() if k not in dropped)
+        if not reverse_weight_mmd:  # no MMD: the reverse term keeps η but loses L_MMD
+            objective += weight * t["l_mmd"] * t["unauthorized"] - weight * t["unauthorized"]
+        return -objective + 0.25 * t["value_loss"]
+
+    cases = [({}, expected()),
+             ({"use_reverse": False}, expected("reverse")),
+             ({"use_kl": False}, expected("kl")),
+             ({"use_mmd": False}, expected("mmd", reverse_weight_mmd=False)),
+             ({"mmd_bonus": 0.0}, expected("mmd"))]
+    for switches, value in cases:
+        loss, metrics = tiny_tcrl(**switches).loss(params, mb)
+        np.testing.assert_allclose(float(loss), value, rtol=1e-4, atol=1e-6, err_msg=str(switches))
+    _, metrics = base.loss(params, mb)
+    np.testing.assert_allclose(metrics["kl"], t["kl"], rtol=1e-4)
+    np.testing.assert_allclose(metrics["l_mmd"], t["l_mmd"], rtol=1e-4)
+    # The printed sign of the KL term adds λ·KL to the objective instead.
+    loss, _ = tiny_tcrl(kl_sign="printed").loss(params, mb)
+    np.testing.assert_allclose(float(loss), expected() - 2e-3 * t["kl"], rtol=1e-4, atol=1e-6)
+
+
+def test_the_reverse_term_lowers_the_probability_of_good_unauthorized_actions():
+    tcrl = tiny_tcrl(mmd_bonus=0.0, use_kl=False, eta_is_learning_rate=False, eta=1.0)
+    params = tiny_params(tcrl)
+    mb = tiny_minibatch(1)
+    positive = mb["unauthorized"]["advantage"] > 0
+
+    def reverse_only(params):
+        # Only the reverse term: zero source advantages, no value loss through it.
+        zero_source = {**mb, "source": {**mb["source"],
+                                        "advantage": jnp.zeros_like(mb["source"]["advantage"])}}
+        loss, metrics = tcrl.loss(params, zero_source)
+        return loss - 0.25 * metrics["value_loss"]
+
+    def log_prob(params):
+        g = mb["unauthorized"]
+        mean, log_std, _ = tcrl.actor.apply(params["actor"], g["obs"])
+        return networks.gaussian_log_prob(mean, log_std, g["action"])
+
+    grads = jax.grad(reverse_only)(params)
+    stepped = jax.tree.map(lambda p, g: p - 1e-3 * g, params, grads)
+    before, after = log_prob(params), log_prob(stepped)
+    weights = jnp.where(positive, 1.0, 0.0)
+    assert float(((after - before) * weights).sum()) < 0
+    # The plain PPO direction (source term) raises them instead.
+    plain = {**mb, "source": mb["unauthorized"]}
+    ppo_grads = jax.grad(lambda p: tiny_tcrl(use_reverse=False, use_kl=False, mmd_bonus=0.0)
+                         .loss(p, plain)[0])(params)
+    ppo_step = jax.tree.map(lambda p, g: p - 1e-3 * g, params, ppo_grads)
+    assert float(((log_prob(ppo_step) - before) * weights).sum()) > 0
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"alpha": 0.0}, "tcrl.alpha=0.0 must be > 0"),
+    ({"lam": -1.0}, "tcrl.lam=-1.0 must be >= 0"),
+    ({"eta": -3e-5}, "tcrl.eta=-3e-05 must be > 0"),
+    ({"kl_sign": "plus"}, "tcrl.kl_sign='plus'; allowed"),
+])
+def test_bad_tcrl_values_are_refused(changes, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(TCRLConfig(), **changes).validate()
+    with pytest.raises(ValueError, match="counts must be equal"):
+        TCRL(CONFIG, TCRLConfig(), 3, 2, 2, 4, authorized_size=8)
+    with pytest.raises(ValueError, match="D_auth has 4 states"):
+        TCRL(CONFIG, TCRLConfig(), 3, 2, 2, 2, authorized_size=4)
+
+
+def test_a_few_tcrl_iterations_on_hopper_give_finite_terms_of_the_right_signs():
+    from tcrl_jax import loop
+    from tcrl_jax.envs import batched, domains
+    from tcrl_jax.tcrl.trainer import authorized_data
+
+    source = domains.Domain("hopper")
+    unauthorized = domains.Domain.parse("hopper", "mass.torso=1.3,friction.foot_geom=0.8")
+    env = batched.make_mixed_env(source, [unauthorized], 2, 2, episode_length=50)
+    config = PPOConfig(steps_per_collect=64, minibatch_size=16, epochs=2)
+    tcrl = TCRL(config, TCRLConfig(), env.observation_size, env.action_size, 2, 2,
+                authorized_size=32)
+    keys, _ = loop.keys_for_seeds(0, 1)
+    state = loop.init_seeds(tcrl, env, keys)
+    # π_auth: another random policy; D_auth: states from the source environments.
+    pi_auth = tcrl.init_policy(jax.random.key(5))
+    states = jax.random.normal(jax.random.key(6), (32, env.observation_size))
+    auth = authorized_data(tcrl.actor, pi_auth, states, tcrl.normalize)
+    state = state.replace(authorized=jax.tree.map(lambda x: x[None], auth))
+    state, metrics = loop.train_chunk(tcrl, env, state, 2)
+    metrics = jax.tree.map(np.asarray, metrics)
+    for key in ("tcrl_objective", "mmd", "l_mmd", "kl", "value_loss", "reverse_term"):
+        assert np.isfinite(metrics[key]).all(), key
+    assert (metrics["mmd"] > 0).all() and (metrics["l_mmd"] <= 1.0).all()
+    assert (metrics["kl"] > 0).all() and (metrics["value_loss"] >= 0).all()
+    assert "unauthorized_episode_return" in metrics
+    assert int(state.env_steps[0]) == 128
