@@ -15,6 +15,7 @@ from typing import Any, Sequence
 
 from tcrl_jax import checkpoint
 from tcrl_jax.agents.ppo import PPOConfig
+from tcrl_jax.tcrl.trainer import TCRLConfig
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.envs import registry
 
@@ -47,6 +48,9 @@ class DomainConfig:
     friction_scale: float = 1.5
     damping_scale: float = 1.3
     size_delta: float = 0.02
+    # algo=tcrl: a JSON file with a list of unauthorized domains (Domain.to_json
+    # objects); "" samples env.num_unauthorized_domains from the randomization above.
+    unauthorized: str = ""
 
     def randomization(self) -> domains_lib.Randomization:
         return domains_lib.Randomization(
@@ -54,13 +58,14 @@ class DomainConfig:
             self.damping_scale, self.size_delta)
 
 
-ALGOS = ("ppo",)
+ALGOS = ("ppo", "tcrl")
 
 
 @dataclasses.dataclass
 class Config:
     preset: str = "paper"
-    # ppo: train PPO on the source domain.
+    # ppo: train PPO on the source domain. tcrl: PPO on the source domain, its
+    # fine-tune on the authorized domain (π_auth, D_auth), then TCRL training.
     algo: str = "ppo"
     seed: int = 0
     # Independent agents trained in one compiled program (vmap over seeds).
@@ -84,9 +89,15 @@ class Config:
     eval_episodes: int = 10
     # Checkpoint the whole training state likewise (and at the end).
     checkpoint_every: int = 150_000
+    # algo=tcrl: env steps of the fine-tune of source seed 0 on the authorized domain
+    # (π_auth; 20 % of the source budget), and the size of D_auth, the states then
+    # collected by π_auth on the authorized domain.
+    authorized_env_steps: int = 600_000
+    authorized_dataset_size: int = 2048
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     domains: DomainConfig = dataclasses.field(default_factory=DomainConfig)
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
+    tcrl: TCRLConfig = dataclasses.field(default_factory=TCRLConfig)
 
     def source_domain(self) -> domains_lib.Domain:
         return domains_lib.Domain.parse(self.env.name, self.domains.source)
@@ -136,13 +147,58 @@ class Config:
                               "domain must change at least one parameter")
         if self.init_from:
             self._check_init_from()
+        if self.algo == "tcrl":
+            self._check_tcrl()
         return self
 
-    def checkpoint_meta(self) -> "checkpoint.CheckpointMeta":
+    def _check_tcrl(self) -> None:
+        try:
+            self.tcrl.validate()
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
+        unauthorized_envs = self.env.num_unauthorized_domains * self.env.envs_per_domain
+        if unauthorized_envs != self.env.num_source_envs:
+            raise ConfigError(
+                f"algo=tcrl pairs source and unauthorized environments: "
+                f"env.num_unauthorized_domains x env.envs_per_domain = {unauthorized_envs} must "
+                f"equal env.num_source_envs={self.env.num_source_envs}")
+        if self.authorized_dataset_size < self.ppo.minibatch_size:
+            raise ConfigError(f"authorized_dataset_size={self.authorized_dataset_size} must be "
+                              f">= ppo.minibatch_size={self.ppo.minibatch_size}")
+        if self.authorized_env_steps < self.ppo.steps_per_collect:
+            raise ConfigError(f"authorized_env_steps={self.authorized_env_steps} must be >= "
+                              f"ppo.steps_per_collect={self.ppo.steps_per_collect}")
+        try:
+            domains = self.unauthorized_domains()
+        except (OSError, ValueError, KeyError) as error:
+            raise ConfigError(f"domains.unauthorized={self.domains.unauthorized}: {error}") from None
+        if domains is not None and len(domains) != self.env.num_unauthorized_domains:
+            raise ConfigError(f"domains.unauthorized lists {len(domains)} domains; "
+                              f"env.num_unauthorized_domains={self.env.num_unauthorized_domains}")
+
+    def unauthorized_domains(self) -> list[domains_lib.Domain] | None:
+        """The domains in `domains.unauthorized`, validated; None when they are to be sampled."""
+        if not self.domains.unauthorized:
+            return None
+        import json
+        import pathlib
+
+        raw = json.loads(pathlib.Path(self.domains.unauthorized).read_text())
+        raw = raw["accepted"] if isinstance(raw, dict) else raw
+        found = [domains_lib.Domain.from_json(item.get("domain", item)) for item in raw]
+        for domain in found:
+            if domain.robot != self.env.name:
+                raise ValueError(f"a domain of robot {domain.robot!r}, but env={self.env.name}")
+            domain.validate()
+        return found
+
+    def checkpoint_meta(self, algo: str | None = None,
+                        num_seeds: int | None = None) -> "checkpoint.CheckpointMeta":
         """What this run's checkpoints record, and what a loaded policy must match."""
         env = registry.make_brax_env(self.env.name)
         return checkpoint.CheckpointMeta(self.env.name, env.observation_size, env.action_size,
-                                         tuple(self.ppo.hidden), self.seeds, self.algo)
+                                         tuple(self.ppo.hidden), num_seeds or self.seeds,
+                                         algo or self.algo)
 
     def _check_init_from(self) -> None:
         try:
@@ -171,7 +227,8 @@ PRESETS: dict[str, dict[str, Any]] = {
               "env.envs_per_domain": 2, "env.episode_length": 100,
               "ppo.total_env_steps": 2048, "ppo.steps_per_collect": 256,
               "ppo.minibatch_size": 64, "ppo.epochs": 2, "steps_per_log": 1024,
-              "eval_every": 1024, "checkpoint_every": 1024, "eval_episodes": 2},
+              "eval_every": 1024, "checkpoint_every": 1024, "eval_episodes": 2,
+              "authorized_env_steps": 512, "authorized_dataset_size": 128},
 }
 
 

@@ -55,8 +55,12 @@ def default_seed_batching() -> str:
 
 
 def map_seeds(fn, args: tuple, batching: str | None = None):
-    """`fn` over the leading seed axis of every leaf of `args`."""
+    """`fn` over the leading seed axis of every leaf of `args`. One seed runs `fn`
+    itself (the axis dropped and restored), the program that never hung on CPU."""
     batching = batching or default_seed_batching()
+    if jax.tree.leaves(args)[0].shape[0] == 1:
+        one = fn(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], one)
     if batching == "vmap":
         return jax.vmap(fn)(*args)
     if batching == "map":
@@ -111,12 +115,14 @@ def _seed_rows(metrics: dict[str, np.ndarray], last_return: np.ndarray) -> list[
 
 def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedule: Schedule,
               meta: checkpoint.CheckpointMeta, keys: jax.Array, eval_key: jax.Array,
-              policy: dict | None = None) -> dict[str, Any]:
+              policy: dict | None = None, fixed: dict | None = None) -> dict[str, Any]:
     """Train (or resume, or skip if finished) one stage; returns its summary.
 
     `keys` [num_seeds] seed the agents; `policy` (leading seed axis), when given, is
-    the starting policy (a fine-tune). Evaluation keys derive from `eval_key` and the
-    step, so evaluating more or less often does not change training.
+    the starting policy (a fine-tune); `fixed` sets state fields that training reads
+    but does not change (TCRL's D_auth), on a fresh start (a resume restores them).
+    Evaluation keys derive from `eval_key` and the step, so evaluating more or less
+    often does not change training.
     """
     stage_dir.mkdir(parents=True, exist_ok=True)
     summary_path = stage_dir / SUMMARY
@@ -128,6 +134,8 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     num_seeds = keys.shape[0]
     if resumed_at is None:
         state = init_seeds(trainer, env, keys, policy)
+        if fixed:
+            state = state.replace(**fixed)
     else:
         template = jax.eval_shape(lambda k: init_seeds(trainer, env, k, policy), keys)
         state = ckpts.restore(template, resumed_at)

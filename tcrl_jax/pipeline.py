@@ -1,7 +1,9 @@
 """The run folder and the pipeline's stages.
 
-Built so far: the `source` stage (PPO on the source domain, `seeds` agents in one
-program). A run folder holds `config.json` (the resolved configuration, written
+Built so far: `source` (PPO on the source domain, `seeds` agents in one program);
+with algo=tcrl also `authorized` (source seed 0 fine-tuned on the authorized
+domain: π_auth, then D_auth collected by it) and `tcrl` (Algorithm 2 from a fresh
+initialization, against the unauthorized domains). A run folder holds `config.json` (the resolved configuration, written
 atomically once it is validated) and one folder per stage with `metrics.csv`,
 `tensorboard/`, `checkpoints/` and, once finished, `summary.json`.
 `resume=<run folder>` re-enters the folder: finished stages are skipped, an
@@ -10,15 +12,20 @@ unfinished one continues from its latest checkpoint.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import pathlib
 import time
 
 import jax
+import numpy as np
 
 from tcrl_jax import checkpoint, loop
 from tcrl_jax import config as config_lib
-from tcrl_jax.agents.ppo import PPO
+from tcrl_jax.agents.ppo import PPO, PPOConfig
 from tcrl_jax.envs import batched
+from tcrl_jax.envs import domains as domains_lib
+from tcrl_jax.tcrl.trainer import TCRL, authorized_data
 from tcrl_jax.logging import write_json
 
 
@@ -45,17 +52,118 @@ def starting_policy(config: config_lib.Config, ppo: PPO) -> dict | None:
     return loop.broadcast_seeds(one, config.seeds)
 
 
+def _schedule(config: config_lib.Config, ppo_config: PPOConfig,
+              source_steps_per_collect: int) -> loop.Schedule:
+    return loop.Schedule(ppo_config.num_collects,
+                         config.steps_per_log // source_steps_per_collect,
+                         ppo_config.steps_per_collect, config.eval_every,
+                         config.checkpoint_every)
+
+
+def _eval_env(config: config_lib.Config, domain) -> batched.BatchedEnv:
+    return batched.make_env([domain], 2 * config.eval_episodes, config.env.episode_length)
+
+
 def run_source_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """PPO on `env.num_source_envs` environments of the source domain."""
     source = config.source_domain()
     env = batched.make_env([source], config.env.num_source_envs, config.env.episode_length)
-    eval_env = batched.make_env([source], 2 * config.eval_episodes, config.env.episode_length)
     ppo = PPO(config.ppo, env.observation_size, env.action_size, env.num_envs)
-    schedule = loop.Schedule(config.ppo.num_collects,
-                             config.steps_per_log // config.ppo.steps_per_collect,
-                             config.ppo.steps_per_collect, config.eval_every,
-                             config.checkpoint_every)
     keys, eval_key = loop.keys_for_seeds(config.seed, config.seeds)
-    return loop.run_stage(run_dir / "source", "source", ppo, env, eval_env, schedule,
-                          config.checkpoint_meta(), keys, eval_key,
+    return loop.run_stage(run_dir / "source", "source", ppo, env, _eval_env(config, source),
+                          _schedule(config, config.ppo, config.ppo.steps_per_collect),
+                          config.checkpoint_meta("ppo"), keys, eval_key,
                           starting_policy(config, ppo))
+
+
+AUTHORIZED_DATASET = "dataset.npz"
+
+
+def run_authorized_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
+    """Fine-tune source seed 0 on the authorized domain (π_auth), then collect D_auth:
+    `authorized_dataset_size` states visited by π_auth (sampling) on that domain."""
+    authorized = config.authorized_domain()
+    env = batched.make_env([authorized], config.env.num_source_envs, config.env.episode_length)
+    ppo_config = dataclasses.replace(config.ppo, total_env_steps=config.authorized_env_steps)
+    ppo = PPO(ppo_config, env.observation_size, env.action_size, env.num_envs)
+    stage_dir = run_dir / "authorized"
+    source = checkpoint.load_policy(run_dir / "source", ppo.policy_template(),
+                                    config.checkpoint_meta("ppo"))
+    start = loop.broadcast_seeds(jax.tree.map(lambda x: x[0], source), 1)
+    keys, eval_key = loop.keys_for_seeds(config.seed + 1, 1)
+    summary = loop.run_stage(stage_dir, "authorized", ppo, env, _eval_env(config, authorized),
+                             _schedule(config, ppo_config, ppo_config.steps_per_collect),
+                             config.checkpoint_meta("ppo", 1), keys, eval_key, start)
+    dataset = stage_dir / AUTHORIZED_DATASET
+    if not dataset.exists():
+        policy = jax.tree.map(lambda x: x[0], checkpoint.load_policy(
+            stage_dir, ppo.policy_template(), config.checkpoint_meta("ppo", 1)))
+        steps = -(-config.authorized_dataset_size // env.num_envs)
+        act = ppo.policy(policy["params"], policy["obs_stats"])
+        collect = jax.jit(lambda e, k: e.rollout(e.reset(k), k, act, steps)[1].obs)
+        obs = np.asarray(collect(env, jax.random.key(config.seed + 2)))
+        obs = obs.reshape((-1, obs.shape[-1]))[: config.authorized_dataset_size]
+        tmp = stage_dir / ("tmp-" + AUTHORIZED_DATASET)
+        np.savez(tmp, obs=obs)
+        tmp.replace(dataset)
+    return summary
+
+
+UNAUTHORIZED_DOMAINS = "unauthorized_domains.json"
+
+
+def unauthorized_domains(config: config_lib.Config, stage_dir: pathlib.Path) -> list:
+    """The configured unauthorized domains, or `env.num_unauthorized_domains` sampled
+    from the randomization around the source (key: seed + 3); saved in the stage
+    folder, which a resume reads back."""
+    saved = stage_dir / UNAUTHORIZED_DOMAINS
+    if saved.exists():
+        return [domains_lib.Domain.from_json(d) for d in json.loads(saved.read_text())]
+    found = config.unauthorized_domains()
+    if found is None:
+        source = config.source_domain()
+        params = domains_lib.sample(jax.random.key(config.seed + 3), config.env.name,
+                                    domains_lib.to_params(source),
+                                    config.domains.randomization(),
+                                    config.env.num_unauthorized_domains)
+        found = [domains_lib.from_params(config.env.name, jax.tree.map(lambda x: x[i], params))
+                 for i in range(config.env.num_unauthorized_domains)]
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    write_json(saved, [d.to_json() for d in found])
+    return found
+
+
+def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
+    """Algorithm 2: TCRL from a fresh initialization on the source + unauthorized
+    batch, with π_auth and D_auth from the authorized stage. Each iteration collects
+    ppo.steps_per_collect source and as many unauthorized transitions, so it runs as
+    many iterations as the source stage (twice its env steps)."""
+    stage_dir = run_dir / "tcrl"
+    source = config.source_domain()
+    env = batched.make_mixed_env(source, unauthorized_domains(config, stage_dir),
+                                 config.env.num_source_envs, config.env.envs_per_domain,
+                                 config.env.episode_length)
+    ppo_config = dataclasses.replace(config.ppo,
+                                     steps_per_collect=2 * config.ppo.steps_per_collect,
+                                     total_env_steps=2 * config.ppo.total_env_steps)
+    n = config.env.num_source_envs
+    trainer = TCRL(ppo_config, config.tcrl, env.observation_size, env.action_size, n,
+                   env.num_envs - n, config.authorized_dataset_size)
+    pi_auth = jax.tree.map(lambda x: x[0], checkpoint.load_policy(
+        run_dir / "authorized", trainer.policy_template(), config.checkpoint_meta("ppo", 1)))
+    states = np.load(run_dir / "authorized" / AUTHORIZED_DATASET)["obs"]
+    authorized = authorized_data(trainer.actor, pi_auth, jax.numpy.asarray(states),
+                                 trainer.normalize)
+    keys, eval_key = loop.keys_for_seeds(config.seed + 4, config.seeds)
+    return loop.run_stage(stage_dir, "tcrl", trainer, env, _eval_env(config, source),
+                          _schedule(config, ppo_config, config.ppo.steps_per_collect),
+                          config.checkpoint_meta("tcrl"), keys, eval_key,
+                          fixed={"authorized": loop.broadcast_seeds(authorized, config.seeds)})
+
+
+def stages_for(config: config_lib.Config) -> list[tuple[str, callable]]:
+    """The stages `algo` runs, in order."""
+    stages = [("source", run_source_stage)]
+    if config.algo == "tcrl":
+        stages += [("authorized", run_authorized_stage), ("tcrl", run_tcrl_stage)]
+    return stages

@@ -2,9 +2,10 @@
 
 It maps `key=value` overrides onto the typed configuration (tcrl_jax.config),
 validates them before anything is built, and prints the resolved configuration.
-Then it runs the pipeline stages built so far (today: `source`, PPO on the
-source domain); randomization, TCRL training, transfer evaluation and the report
-attach here as they are built.
+Then it runs the stages of `algo` (pipeline.stages_for): `ppo` trains PPO on the
+source domain; `tcrl` adds the authorized fine-tune and TCRL training. The
+environment randomization screening, transfer evaluation and report attach here as
+they are built.
 """
 
 from __future__ import annotations
@@ -54,12 +55,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     run_dir = pipeline.run_dir_for(config)
     print(f"# run folder: {run_dir}" + (" (resumed)" if config.resume else ""))
-    print("# stages built so far: source (PPO on the source domain)")
-    summary = pipeline.run_source_stage(config, run_dir)
-    final = summary.get("final_eval_return_deterministic", {})
-    print(f"# source stage done: {summary['env_steps']:,} env steps, final deterministic "
-          f"evaluation return {final.get('mean', float('nan')):.2f} ± "
-          f"{final.get('std', float('nan')):.2f} over {summary['num_seeds']} seed(s)")
+    stages = pipeline.stages_for(config)
+    print(f"# stages: {', '.join(name for name, _ in stages)}")
+    for name, run in stages:
+        summary = run(config, run_dir)
+        final = summary.get("final_eval_return_deterministic", {})
+        print(f"# {name} stage done: {summary['env_steps']:,} env steps, final deterministic "
+              f"evaluation return {final.get('mean', float('nan')):.2f} ± "
+              f"{final.get('std', float('nan')):.2f} over {summary['num_seeds']} seed(s)")
     return 0
 
 

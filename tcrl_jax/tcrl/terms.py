@@ -30,9 +30,8 @@ def mmd(source: jax.Array, target: jax.Array, num_kernels: int = 5,
     n = joint.shape[0]
     bandwidth = jax.lax.stop_gradient(d2.sum() / (n * n - n))
     bandwidth = jnp.maximum(bandwidth, 1e-12)
-    exponents = jnp.arange(num_kernels) - num_kernels // 2
     kernels = sum(jnp.exp(-d2 / (bandwidth * kernel_mul ** float(e)))
-                  for e in exponents.tolist())
+                  for e in range(-(num_kernels // 2), num_kernels - num_kernels // 2))
     n_source = source.shape[0]
     k_ss = kernels[:n_source, :n_source].mean()
     k_tt = kernels[n_source:, n_source:].mean()
