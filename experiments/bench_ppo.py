@@ -1,7 +1,7 @@
 """Training throughput of our PPO against the raw rollout and brax's PPO, in one process.
 
     python experiments/bench_ppo.py [--env hopper] [--envs 4096] [--calls 3]
-        [--parts raw,ours,brax,vmapped] [--runs 32] [--out experiments/results] [--tag gpu]
+        [--parts raw,ours,tcrl,brax,vmapped] [--runs 32] [--out experiments/results] [--tag gpu]
 
 - raw: the domain-batched rollout with a random policy (experiments/bench_env.py).
 - ours: `loop.train_chunk` (rollout + GAE + epochs x minibatches, one seed) at
@@ -9,8 +9,12 @@
 - brax: `brax.training.agents.ppo.train` on the same MJX environment with the same
   batch (unroll 16, 8 minibatches of 512 x 16, 4 updates per batch), evaluation off;
   its own `training/sps` of the second epoch (the first includes compilation).
+- tcrl: the TCRL training step at `--envs` environments (half source, half 8
+  unauthorized domains), 16 steps per env, 8 minibatches of 1/16 of the collect per
+  group (as many gradient steps and samples as `ours`), 4 epochs.
 - vmapped: the paper's PPO (64 envs, Tianshou settings), 1 run against `--runs` runs
-  vmapped in one program (seeds), aggregate env steps/s.
+  vmapped in one program (seeds), aggregate env steps/s; with tcrl also the paper's
+  TCRL iteration (32 + 32 envs, 2,048 + 2,048 steps) against the PPO iteration.
 Every timed call follows a compile call; the numbers are env steps per second.
 """
 
@@ -58,6 +62,37 @@ def time_ours(robot: str, num_envs: int, config: PPOConfig, num_runs: int, colle
             "value_loss_last": float(np.asarray(metrics["value_loss"]).mean())}
 
 
+def time_tcrl(robot: str, num_envs: int, config: PPOConfig, collects: int, calls: int) -> dict:
+    """TCRL on `num_envs` environments: half source, half 8 sampled unauthorized
+    domains; `config.steps_per_collect` counts both halves. D_auth: zeros (the cost
+    does not depend on its values)."""
+    from tcrl_jax.tcrl.trainer import TCRL, TCRLConfig
+
+    env = bench_env.make(robot, num_envs, True, jax.random.key(0))
+    half = num_envs // 2
+    trainer = TCRL(config, TCRLConfig(), env.observation_size, env.action_size, half, half,
+                   authorized_size=2048)
+    keys, _ = loop.keys_for_seeds(0, 1)
+    start = time.perf_counter()
+    state = loop.init_seeds(trainer, env, keys)
+    state, metrics = loop.train_chunk(trainer, env, state, collects)
+    jax.block_until_ready(metrics)
+    compile_s = time.perf_counter() - start
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        state, metrics = loop.train_chunk(trainer, env, state, collects)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - start)
+    steps = collects * config.steps_per_collect
+    return {"num_envs": num_envs, "env_steps_per_call": steps,
+            "compile_and_first_call_s": round(compile_s, 2),
+            "call_s": [round(t, 4) for t in times],
+            "seconds_per_iteration": float(np.median(times)) / collects,
+            "env_steps_per_s": steps / float(np.median(times)),
+            "mmd_last": float(np.asarray(metrics["mmd"]).mean())}
+
+
 def fast_config(num_envs: int) -> PPOConfig:
     steps = num_envs * 16
     return PPOConfig(total_env_steps=steps * 1000, steps_per_collect=steps,
@@ -103,7 +138,7 @@ def main() -> None:
     parser.add_argument("--env", default="hopper")
     parser.add_argument("--envs", default="4096")
     parser.add_argument("--calls", type=int, default=3)
-    parser.add_argument("--parts", default="raw,ours,brax,vmapped")
+    parser.add_argument("--parts", default="raw,ours,tcrl,brax,vmapped")
     parser.add_argument("--runs", type=int, default=32)
     parser.add_argument("--out", default=str(common.RESULTS))
     parser.add_argument("--tag", default=jax.default_backend())
@@ -119,6 +154,14 @@ def main() -> None:
             ours = time_ours(args.env, num_envs, fast_config(num_envs), 1, 2, args.calls)
             result["parts"].setdefault("ours", []).append(ours)
             print("ours", ours, flush=True)
+        if "tcrl" in parts:
+            # Same envs and minibatch count per group as `ours`: 16 steps per env.
+            steps = num_envs * 16
+            tcrl = time_tcrl(args.env, num_envs, PPOConfig(
+                total_env_steps=steps * 1000, steps_per_collect=steps,
+                minibatch_size=steps // 16, epochs=4), 2, args.calls)
+            result["parts"].setdefault("tcrl", []).append(tcrl)
+            print("tcrl", tcrl, flush=True)
         if "brax" in parts:
             result["parts"].setdefault("brax", []).append(time_brax(args.env, num_envs))
             print("brax", result["parts"]["brax"][-1], flush=True)
@@ -129,6 +172,13 @@ def main() -> None:
         result["parts"]["vmapped"] = {"one_run": one, "many_runs": many,
                                       "speedup": many["env_steps_per_s"] / one["env_steps_per_s"]}
         print("vmapped", result["parts"]["vmapped"], flush=True)
+        if "tcrl" in parts:  # the paper's TCRL iteration: 32 + 32 envs, 2,048 + 2,048 steps
+            tcrl = time_tcrl(args.env, 64, PPOConfig(steps_per_collect=4096), 4, args.calls)
+            ppo_iteration = float(np.median(one["call_s"])) / 4
+            result["parts"]["paper_iteration"] = {
+                "ppo_seconds_per_iteration": ppo_iteration, "tcrl": tcrl,
+                "tcrl_over_ppo": tcrl["seconds_per_iteration"] / ppo_iteration}
+            print("paper_iteration", result["parts"]["paper_iteration"], flush=True)
     path = common.write(f"bench_ppo_{args.env}_{args.tag}", result, pathlib.Path(args.out))
     print(f"wrote {path}")
 
