@@ -2,44 +2,11 @@
 
 from __future__ import annotations
 
-import datetime
-import os
 import pathlib
-import platform
-import subprocess
-import sys
+
+from tcrl_jax.provenance import provenance  # noqa: F401  (experiments import it from here)
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
-
-
-def provenance() -> dict:
-    import jax
-
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                    capture_output=True, text=True).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        # The GPU machine gets the working tree without .git: pass TCRL_COMMIT there.
-        commit, dirty = os.environ.get("TCRL_COMMIT", "unknown"), False
-    versions = {}
-    for module in ("jax", "jaxlib", "mujoco", "brax", "flax", "optax"):
-        try:
-            versions[module] = __import__(module).__version__
-        except ImportError:
-            versions[module] = None
-    device = jax.devices()[0]
-    return {
-        "command": " ".join(["python", *sys.argv]),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": commit + ("+dirty" if dirty else ""),
-        "device": f"{device.platform}: {getattr(device, 'device_kind', str(device))}",
-        "num_devices": jax.device_count(),
-        "host": platform.node(),
-        "python": platform.python_version(),
-        "versions": versions,
-    }
 
 
 def write(name: str, payload: dict, out_dir: pathlib.Path | None = None) -> pathlib.Path:

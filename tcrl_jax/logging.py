@@ -39,8 +39,14 @@ class MetricsLogger:
             with self._path.open(newline="") as handle:
                 reader = csv.DictReader(handle)
                 self._fields = reader.fieldnames
-                kept = [{k: _number(v) for k, v in row.items()} for row in reader
-                        if resume_after is not None and int(row["env_steps"]) <= resume_after]
+                kept = []
+                for row in reader:
+                    try:
+                        parsed = {k: _number(v) for k, v in row.items()}
+                    except (TypeError, ValueError):  # a line cut short by a kill
+                        continue
+                    if resume_after is not None and parsed["env_steps"] <= resume_after:
+                        kept.append(parsed)
             self._rows = kept
             self._rewrite()
         self._tb = SummaryWriter(str(stage_dir / "tensorboard"),

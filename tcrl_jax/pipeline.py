@@ -27,18 +27,27 @@ from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.tcrl.trainer import TCRL, authorized_data
 from tcrl_jax.logging import write_json
+from tcrl_jax.provenance import provenance
+
+
+PROVENANCE = "provenance.json"
 
 
 def run_dir_for(config: config_lib.Config) -> pathlib.Path:
-    """The run folder: the one being resumed, or a new one (created here)."""
+    """The run folder: the one being resumed, or a new one (created here). Each start
+    appends its command, device, versions, commit and date to provenance.json."""
     if config.resume:
-        return pathlib.Path(config.resume)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    seeds = f"x{config.seeds}" if config.seeds > 1 else ""
-    run_dir = (pathlib.Path(config.run_root)
-               / f"{config.env.name}-{config.algo}-seed{config.seed}{seeds}-{stamp}")
-    run_dir.mkdir(parents=True, exist_ok=False)
-    write_json(run_dir / config_lib.RUN_CONFIG, config_lib.to_dict(config))
+        run_dir = pathlib.Path(config.resume)
+    else:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        seeds = f"x{config.seeds}" if config.seeds > 1 else ""
+        run_dir = (pathlib.Path(config.run_root)
+                   / f"{config.env.name}-{config.algo}-seed{config.seed}{seeds}-{stamp}")
+        run_dir.mkdir(parents=True, exist_ok=False)
+        write_json(run_dir / config_lib.RUN_CONFIG, config_lib.to_dict(config))
+    history_path = run_dir / PROVENANCE
+    history = json.loads(history_path.read_text()) if history_path.exists() else []
+    write_json(history_path, history + [provenance()])
     return run_dir
 
 

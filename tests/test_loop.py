@@ -82,7 +82,8 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypat
 def test_a_crash_before_the_first_checkpoint_restarts_cleanly(tmp_path):
     stage = tmp_path / "stage"
     stage.mkdir()
-    (stage / "metrics.csv").write_text("env_steps,seed,x\n64,0,1.0\n")  # a row with no checkpoint
+    # A row with no checkpoint behind it, and a line cut short by a kill.
+    (stage / "metrics.csv").write_text("env_steps,seed,x\n64,0,1.0\n128,0")
     run(stage)
     assert [int(r["env_steps"]) for r in read_rows(stage)] == [128, 256, 384, 512]
 
