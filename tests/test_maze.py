@@ -101,3 +101,39 @@ def test_unknown_or_mismatched_layouts_are_refused():
         make_maze_env(["sorce"])
     with pytest.raises(LayoutError, match="share walls"):
         make_maze_env([small(), "source"])
+
+
+def test_dqn_td_loss_matches_numpy():
+    from tcrl_jax.agents.dqn import DQN, DQNConfig, td_loss
+
+    dqn = DQN(DQNConfig(hidden=(8,)), 4, 3, 2)
+    params = dqn.q_network.init(jax.random.key(0), jnp.zeros((1, 4)))
+    target = dqn.q_network.init(jax.random.key(1), jnp.zeros((1, 4)))
+    rng = np.random.default_rng(0)
+    batch = {"obs": rng.normal(size=(6, 4)), "action": rng.integers(0, 3, 6),
+             "reward": rng.normal(size=6), "next_obs": rng.normal(size=(6, 4)),
+             "terminated": (rng.random(6) < 0.5).astype(float)}
+    batch = {k: jnp.asarray(v, jnp.int32 if k == "action" else jnp.float32)
+             for k, v in batch.items()}
+    loss, _ = td_loss(dqn.q_network, params, target, batch, 0.9)
+    q = np.asarray(dqn.q_network.apply(params, batch["obs"])[0])
+    next_q = np.asarray(dqn.q_network.apply(target, batch["next_obs"])[0])
+    expected = np.mean((q[np.arange(6), np.asarray(batch["action"])]
+                        - (np.asarray(batch["reward"]) + 0.9 * (1 - np.asarray(
+                            batch["terminated"])) * next_q.max(-1))) ** 2)
+    np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+
+
+def test_dqn_learns_a_small_maze():
+    from tcrl_jax.agents.dqn import DQN, DQNConfig
+
+    env = make_maze_env([small(episode_length=30)], 8)
+    config = DQNConfig(total_env_steps=8 * 1500, buffer_size=4000, learning_starts=256,
+                       target_update_every=100, epsilon_fraction=0.4, learning_rate=3e-3)
+    dqn = DQN(config, env.observation_size, env.action_size, env.num_envs)
+    state = jax.jit(dqn.init)(env, jax.random.key(0))
+    state, metrics = jax.jit(lambda s: dqn.steps(env, s, 1500))(state)
+    _, tr = env.rollout(env.reset(), jax.random.key(1), dqn.greedy(state.params), 30)
+    first_return = float(tr.episode_return[np.argmax(np.asarray(tr.done[:, 0])), 0])
+    assert first_return == maze.GOAL_REWARD  # the greedy policy walks to the goal
+    assert int(np.argmax(np.asarray(tr.done[:, 0]))) + 1 == 4  # by the shortest route
