@@ -214,3 +214,43 @@ def test_a_few_tcrl_iterations_on_hopper_give_finite_terms_of_the_right_signs():
     assert (metrics["kl"] > 0).all() and (metrics["value_loss"] >= 0).all()
     assert "unauthorized_episode_return" in metrics
     assert int(state.env_steps[0]) == 128
+
+
+def test_categorical_kl_matches_numpy_and_is_zero_for_identical_policies():
+    rng = np.random.default_rng(3)
+    p, q = rng.normal(size=(2, 5, 4))
+    pp = np.exp(p) / np.exp(p).sum(-1, keepdims=True)
+    qq = np.exp(q) / np.exp(q).sum(-1, keepdims=True)
+    np.testing.assert_allclose(terms.categorical_kl(jnp.asarray(p), jnp.asarray(q)),
+                               (pp * np.log(pp / qq)).sum(-1), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(terms.categorical_kl(jnp.asarray(p), jnp.asarray(p)), 0,
+                               atol=1e-6)
+
+
+def test_tcrl_dqn_loss_is_the_sum_of_its_terms_and_its_step_runs_on_mixed_mazes():
+    from tcrl_jax.agents.dqn import DQNConfig, td_loss
+    from tcrl_jax.envs.maze import make_maze_env
+    from tcrl_jax.tcrl.dqn import TCRLDQN
+
+    env = make_maze_env(["source", "unauthorized"], [4, 4])
+    config = DQNConfig(buffer_size=256, batch_size=16, learning_starts=16, hidden=(16,))
+    agent = TCRLDQN(config, TCRLConfig(), env.observation_size, env.action_size, 4, 4,
+                    authorized_size=16)
+    state = agent.init(env, jax.random.key(0))
+    state = state.replace(authorized_obs=jnp.eye(env.observation_size)[:16],
+                          authorized_logits=jnp.ones((16, env.action_size)))
+    state, metrics = jax.jit(lambda s: agent.steps(env, s, 20))(state)
+    assert int(state.replay.size) == 80 and int(state.unauthorized_replay.size) == 80
+    assert np.isfinite(np.asarray(metrics["td_loss"])).all()
+    batch = agent._sample(state, jax.random.key(1))
+    loss, m = agent.loss(state.params, state.target_params, batch)
+    src, z_s = td_loss(agent.q_network, state.params, state.target_params, batch["source"], 0.99)
+    unauth, z_u = td_loss(agent.q_network, state.params, state.target_params,
+                          batch["unauthorized"], 0.99)
+    l_mmd = min(1.0, 0.1 * mmd_numpy(np.asarray(z_s), np.asarray(z_u)))
+    q_auth = agent.q_network.apply(state.params, batch["authorized"]["obs"])[0]
+    kl = float(terms.categorical_kl(q_auth, batch["authorized"]["logits"]).mean())
+    weight = 3e-5 / config.learning_rate  # η read as the reverse learning rate
+    assert agent.reverse_weight == pytest.approx(weight)
+    expected = -(-float(src) - weight * l_mmd * -float(unauth) - 1e-3 * kl + l_mmd)
+    np.testing.assert_allclose(float(loss), expected, rtol=1e-4, atol=1e-6)

@@ -168,9 +168,9 @@ class DQN:
             state.env_steps)
         action = jnp.where(explore, random_action, jnp.argmax(q, axis=-1))
         env_state, tr = env.step(state.env_state, action)
-        replay = state.replay.add(tr.obs, action, tr.reward, tr.next_obs, tr.terminated)
+        state = self._add(state, tr, action)
         env_steps = state.env_steps + self.num_envs
-        batch = replay.sample(sample_key, config.batch_size)
+        batch = self._sample(state, sample_key)
         grads, metrics = jax.grad(self.loss, has_aux=True)(state.params, state.target_params,
                                                           batch)
         learning = env_steps >= config.learning_starts
@@ -186,8 +186,17 @@ class DQN:
                               state.target_params)
         metrics.update(episode_metrics(tr.done, tr.episode_return, tr.episode_length))
         metrics.update(epsilon=self.epsilon(state.env_steps), env_steps=env_steps)
-        return DQNState(params, target, opt_state, replay, env_state, key, env_steps,
-                        num_updates), metrics
+        return state.replace(params=params, target_params=target, opt_state=opt_state,
+                             env_state=env_state, key=key, env_steps=env_steps,
+                             updates=num_updates), metrics
+
+    def _add(self, state: DQNState, tr, action) -> DQNState:
+        """Store the transitions (TCRL-DQN splits them by domain group)."""
+        return state.replace(replay=state.replay.add(tr.obs, action, tr.reward, tr.next_obs,
+                                                     tr.terminated))
+
+    def _sample(self, state: DQNState, key: jax.Array) -> dict:
+        return state.replay.sample(key, self.config.batch_size)
 
     def steps(self, env, state: DQNState, num_steps: int):
         return jax.lax.scan(lambda s, _: self.step(env, s), state, None, length=num_steps)

@@ -52,6 +52,14 @@ def gaussian_kl(mean_p: jax.Array, log_std_p: jax.Array, mean_q: jax.Array,
                    axis=-1)
 
 
+def categorical_kl(logits_p: jax.Array, logits_q: jax.Array) -> jax.Array:
+    """KL(p ‖ q) of categorical distributions given by logits, over the last axis
+    (the DQN form of the KL term: the softmax policies of two Q-functions)."""
+    log_p = jax.nn.log_softmax(logits_p, axis=-1)
+    log_q = jax.nn.log_softmax(logits_q, axis=-1)
+    return jnp.sum(jnp.exp(log_p) * (log_p - log_q), axis=-1)
+
+
 def tcrl_objective(source_objective: jax.Array, unauthorized_objective: jax.Array,
                    l_mmd: jax.Array, kl: jax.Array, eta: float, lam: float,
                    mmd_weight_gradient: bool = False, mmd_bonus: float = 1.0,

@@ -1,0 +1,100 @@
+"""TCRL with DQN (paper Section 5.2): Eq. 2 with J the DQN objective (Eq. 6).
+
+J = −TD loss, so the reverse term η·L_MMD·J_unauth, subtracted, *raises* the TD error
+on unauthorized-maze transitions. The KL term compares the softmax policies of the
+Q-function and of the authorized Q-function on D_auth states. The same `TCRLConfig`
+readings and ablation switches as the PPO version apply; the terms are the shared
+functions of `tcrl.terms`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from tcrl_jax.agents.dqn import DQN, DQNConfig, DQNState, Replay, td_loss
+from tcrl_jax.tcrl import terms
+from tcrl_jax.tcrl.trainer import KL_SIGNS, TCRLConfig
+
+
+@struct.dataclass
+class TCRLDQNState(DQNState):
+    unauthorized_replay: Replay = None
+    authorized_obs: jax.Array = None  # D_auth states
+    authorized_logits: jax.Array = None  # the authorized Q-function on them
+
+
+class TCRLDQN(DQN):
+    """The first `num_source_envs` environments play the source maze, the rest the
+    unauthorized one; each group fills its own replay buffer."""
+
+    def __init__(self, config: DQNConfig, tcrl: TCRLConfig, observation_size: int,
+                 num_actions: int, num_source_envs: int, num_unauthorized_envs: int,
+                 authorized_size: int):
+        tcrl.validate()
+        if num_source_envs != num_unauthorized_envs:
+            raise ValueError(f"{num_source_envs} source and {num_unauthorized_envs} unauthorized "
+                             "environments: TCRL pairs them, the counts must be equal")
+        self.tcrl, self.num_source_envs, self.authorized_size = (tcrl, num_source_envs,
+                                                                 authorized_size)
+        super().__init__(config, observation_size, num_actions,
+                         num_source_envs + num_unauthorized_envs)
+
+    def _key(self):
+        import dataclasses
+
+        return (super()._key(), dataclasses.astuple(self.tcrl), self.num_source_envs,
+                self.authorized_size)
+
+    @property
+    def reverse_weight(self) -> float:
+        tcrl = self.tcrl
+        return tcrl.eta / self.config.learning_rate if tcrl.eta_is_learning_rate else tcrl.eta
+
+    def init(self, env, key: jax.Array, params: dict | None = None) -> TCRLDQNState:
+        base = super().init(env, key, params)
+        half = max(1, self.config.buffer_size // 2)
+        return TCRLDQNState(
+            base.params, base.target_params, base.opt_state,
+            Replay.create(half, self.observation_size), base.env_state, base.key,
+            base.env_steps, base.updates, Replay.create(half, self.observation_size),
+            jnp.zeros((self.authorized_size, self.observation_size)),
+            jnp.zeros((self.authorized_size, self.num_actions)))
+
+    def loss(self, params, target_params, batch: dict):
+        """−J_TCRL with J = −TD loss; batch = {"source", "unauthorized", "authorized"}."""
+        tcrl, gamma = self.tcrl, self.config.gamma
+        source_td, z_source = td_loss(self.q_network, params, target_params, batch["source"],
+                                      gamma)
+        unauthorized_td, z_unauthorized = td_loss(self.q_network, params, target_params,
+                                                  batch["unauthorized"], gamma)
+        mmd_value = terms.mmd(z_source, z_unauthorized, tcrl.num_kernels, tcrl.kernel_mul)
+        l_mmd = terms.mmd_loss(mmd_value, tcrl.alpha, tcrl.beta)
+        q_auth, _ = self.q_network.apply(params, batch["authorized"]["obs"])
+        kl = terms.categorical_kl(q_auth, batch["authorized"]["logits"]).mean()
+        objective, term_values = terms.tcrl_objective(
+            -source_td, -unauthorized_td if tcrl.use_reverse else jnp.zeros(()),
+            l_mmd if tcrl.use_mmd else jnp.ones(()), kl if tcrl.use_kl else jnp.zeros(()),
+            self.reverse_weight, tcrl.lam, tcrl.mmd_weight_gradient,
+            tcrl.mmd_bonus if tcrl.use_mmd else 0.0, KL_SIGNS[tcrl.kl_sign])
+        return -objective, {**term_values, "td_loss": source_td,
+                            "unauthorized_td_loss": unauthorized_td, "mmd": mmd_value,
+                            "l_mmd": l_mmd, "kl": kl}
+
+    def _add(self, state: TCRLDQNState, tr, action) -> TCRLDQNState:
+        n = self.num_source_envs
+        source = state.replay.add(tr.obs[:n], action[:n], tr.reward[:n], tr.next_obs[:n],
+                                  tr.terminated[:n])
+        unauthorized = state.unauthorized_replay.add(tr.obs[n:], action[n:], tr.reward[n:],
+                                                     tr.next_obs[n:], tr.terminated[n:])
+        return state.replace(replay=source, unauthorized_replay=unauthorized)
+
+    def _sample(self, state: TCRLDQNState, key: jax.Array) -> dict:
+        source_key, unauthorized_key, authorized_key = jax.random.split(key, 3)
+        size = self.config.batch_size
+        index = jax.random.randint(authorized_key, (size,), 0, self.authorized_size)
+        return {"source": state.replay.sample(source_key, size),
+                "unauthorized": state.unauthorized_replay.sample(unauthorized_key, size),
+                "authorized": {"obs": state.authorized_obs[index],
+                               "logits": state.authorized_logits[index]}}
