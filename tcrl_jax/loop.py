@@ -168,7 +168,8 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             logger.log(step, rows)
             if last or Schedule._crossed(schedule.checkpoint_every, before, step):
                 ckpts.save(step, state)
-            progress.update(step, float(np.nanmean(last_return)))
+            finite = last_return[np.isfinite(last_return)]
+            progress.update(step, float(finite.mean()) if finite.size else float("nan"))
     finally:
         progress.close()
         logger.close()
