@@ -9,13 +9,15 @@ functions of `tcrl.terms`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from tcrl_jax.agents.dqn import DQN, DQNConfig, DQNState, Replay, td_loss
 from tcrl_jax.tcrl import terms
-from tcrl_jax.tcrl.trainer import KL_SIGNS, TCRLConfig
+from tcrl_jax.tcrl.trainer import KL_SIGNS, TCRLConfig, check_pairing
 
 
 @struct.dataclass
@@ -33,24 +35,19 @@ class TCRLDQN(DQN):
                  num_actions: int, num_source_envs: int, num_unauthorized_envs: int,
                  authorized_size: int):
         tcrl.validate()
-        if num_source_envs != num_unauthorized_envs:
-            raise ValueError(f"{num_source_envs} source and {num_unauthorized_envs} unauthorized "
-                             "environments: TCRL pairs them, the counts must be equal")
+        check_pairing(num_source_envs, num_unauthorized_envs)
         self.tcrl, self.num_source_envs, self.authorized_size = (tcrl, num_source_envs,
                                                                  authorized_size)
         super().__init__(config, observation_size, num_actions,
                          num_source_envs + num_unauthorized_envs)
 
     def _key(self):
-        import dataclasses
-
         return (super()._key(), dataclasses.astuple(self.tcrl), self.num_source_envs,
                 self.authorized_size)
 
     @property
     def reverse_weight(self) -> float:
-        tcrl = self.tcrl
-        return tcrl.eta / self.config.learning_rate if tcrl.eta_is_learning_rate else tcrl.eta
+        return self.tcrl.reverse_weight(self.config.learning_rate)
 
     def init(self, env, key: jax.Array, params: dict | None = None) -> TCRLDQNState:
         base = super().init(env, key, params)

@@ -53,6 +53,10 @@ class TCRLConfig:
     use_kl: bool = True
     use_reverse: bool = True
 
+    def reverse_weight(self, learning_rate: float) -> float:
+        """The weight of the reverse term in the one loss."""
+        return self.eta / learning_rate if self.eta_is_learning_rate else self.eta
+
     def validate(self) -> None:
         """Raise ValueError naming the first value out of range."""
         for key in ("eta", "alpha", "beta", "kernel_mul"):
@@ -88,6 +92,13 @@ def authorized_data(actor, policy: dict, obs: jax.Array, normalize) -> Authorize
     return AuthorizedData(obs, mean, log_std)
 
 
+def check_pairing(num_source_envs: int, num_unauthorized_envs: int) -> None:
+    """TCRL pairs each source sample with an unauthorized one: equal env counts."""
+    if num_source_envs != num_unauthorized_envs:
+        raise ValueError(f"{num_source_envs} source and {num_unauthorized_envs} unauthorized "
+                         "environments: TCRL pairs them, the counts must be equal")
+
+
 class TCRL(PPO):
     """PPO whose loss is Eq. 2; `config.steps_per_collect` counts both domain groups."""
 
@@ -95,9 +106,7 @@ class TCRL(PPO):
                  action_size: int, num_source_envs: int, num_unauthorized_envs: int,
                  authorized_size: int):
         tcrl.validate()
-        if num_source_envs != num_unauthorized_envs:
-            raise ValueError(f"{num_source_envs} source and {num_unauthorized_envs} unauthorized "
-                             "environments: TCRL pairs them, the counts must be equal")
+        check_pairing(num_source_envs, num_unauthorized_envs)
         if authorized_size < config.minibatch_size:
             raise ValueError(f"D_auth has {authorized_size} states, fewer than "
                              f"ppo.minibatch_size={config.minibatch_size}")
@@ -116,8 +125,7 @@ class TCRL(PPO):
 
     @property
     def reverse_weight(self) -> float:
-        tcrl = self.tcrl
-        return tcrl.eta / self.config.learning_rate if tcrl.eta_is_learning_rate else tcrl.eta
+        return self.tcrl.reverse_weight(self.config.learning_rate)
 
     def init(self, env, key: jax.Array, policy: dict | None = None) -> TCRLState:
         """As PPO's, with a zero D_auth of the right shape: set it with
