@@ -94,6 +94,12 @@ def init_seeds(trainer, env, keys, policy=None, batching: str | None = None):
     return map_seeds(lambda k, p: trainer.init(env, k, p), (keys, policy), batching)
 
 
+def _finite_mean(values: np.ndarray) -> float:
+    """The mean of the finite values; NaN (without a warning) when there are none."""
+    finite = np.asarray(values, float)[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
+
+
 def _seed_rows(metrics: dict[str, np.ndarray], last_return: np.ndarray) -> list[dict]:
     """One row per seed: means over the call's iterations; the episode return is the
     mean over the episodes finished in this call (the previous value if none did)."""
@@ -104,7 +110,7 @@ def _seed_rows(metrics: dict[str, np.ndarray], last_return: np.ndarray) -> list[
             last_return[seed] = float(np.nansum(metrics["episode_return"][seed]
                                                 * metrics["episodes"][seed]) / finished)
         row = {"seed": seed}
-        row.update({k: float(np.nanmean(v[seed])) for k, v in metrics.items()
+        row.update({k: _finite_mean(v[seed]) for k, v in metrics.items()
                     if k not in ("env_steps", "episodes")})
         row["episodes"] = int(finished)
         row["episode_return"] = float(last_return[seed])
@@ -168,8 +174,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             logger.log(step, rows)
             if last or Schedule._crossed(schedule.checkpoint_every, before, step):
                 ckpts.save(step, state)
-            finite = last_return[np.isfinite(last_return)]
-            progress.update(step, float(finite.mean()) if finite.size else float("nan"))
+            progress.update(step, _finite_mean(last_return))
     finally:
         progress.close()
         logger.close()
