@@ -50,7 +50,7 @@ def default_seed_batching() -> str:
     """How the seed axis is batched: `vmap` on accelerators; `map` (a `lax.map`, one
     seed after another inside the same program) on CPU, where XLA's CPU runtime in
     jax 0.10.2 deadlocks at random in vmapped MJX programs (hopper smoke runs with vmap
-    over 2 seeds: 11 of 15 hung; see docs/method.md)."""
+    over 2 seeds: 11 of 15 hung; docs/method.md)."""
     return "map" if jax.default_backend() == "cpu" else "vmap"
 
 
