@@ -9,15 +9,13 @@ functions of `tcrl.terms`.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from tcrl_jax.agents.dqn import DQN, DQNConfig, DQNState, Replay, td_loss
 from tcrl_jax.tcrl import terms
-from tcrl_jax.tcrl.trainer import KL_SIGNS, TCRLConfig, check_pairing
+from tcrl_jax.tcrl.trainer import KL_SIGNS, PairedTraining, TCRLConfig, check_pairing
 
 
 @struct.dataclass
@@ -27,7 +25,7 @@ class TCRLDQNState(DQNState):
     authorized_logits: jax.Array = None  # the authorized Q-function on them
 
 
-class TCRLDQN(DQN):
+class TCRLDQN(PairedTraining, DQN):
     """The first `num_source_envs` environments play the source maze, the rest the
     unauthorized one; each group fills its own replay buffer."""
 
@@ -40,14 +38,6 @@ class TCRLDQN(DQN):
                                                                  authorized_size)
         super().__init__(config, observation_size, num_actions,
                          num_source_envs + num_unauthorized_envs)
-
-    def _key(self):
-        return (super()._key(), dataclasses.astuple(self.tcrl), self.num_source_envs,
-                self.authorized_size)
-
-    @property
-    def reverse_weight(self) -> float:
-        return self.tcrl.reverse_weight(self.config.learning_rate)
 
     def init(self, env, key: jax.Array, params: dict | None = None) -> TCRLDQNState:
         base = super().init(env, key, params)

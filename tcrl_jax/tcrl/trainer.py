@@ -99,7 +99,20 @@ def check_pairing(num_source_envs: int, num_unauthorized_envs: int) -> None:
                          "environments: TCRL pairs them, the counts must be equal")
 
 
-class TCRL(PPO):
+class PairedTraining:
+    """What the PPO and DQN versions of TCRL share on top of their base learner: the
+    compile key and the reverse-term weight. Mixed in before the learner class."""
+
+    def _key(self):
+        return (super()._key(), dataclasses.astuple(self.tcrl), self.num_source_envs,
+                self.authorized_size)
+
+    @property
+    def reverse_weight(self) -> float:
+        return self.tcrl.reverse_weight(self.config.learning_rate)
+
+
+class TCRL(PairedTraining, PPO):
     """PPO whose loss is Eq. 2; `config.steps_per_collect` counts both domain groups."""
 
     def __init__(self, config: PPOConfig, tcrl: TCRLConfig, observation_size: int,
@@ -118,14 +131,6 @@ class TCRL(PPO):
 
     def minibatches_per_epoch(self) -> int:
         return self.config.steps_per_collect // 2 // self.config.minibatch_size
-
-    def _key(self):
-        return (super()._key(), dataclasses.astuple(self.tcrl), self.num_source_envs,
-                self.authorized_size)
-
-    @property
-    def reverse_weight(self) -> float:
-        return self.tcrl.reverse_weight(self.config.learning_rate)
 
     def init(self, env, key: jax.Array, policy: dict | None = None) -> TCRLState:
         """As PPO's, with a zero D_auth of the right shape: set it with
