@@ -145,15 +145,21 @@ def main() -> None:
     args = parser.parse_args()
     parts = args.parts.split(",")
     result = {"provenance": common.provenance(), "env": args.env, "parts": {}}
+    name, out = f"bench_ppo_{args.env}_{args.tag}", pathlib.Path(args.out)
+
+    def report(part: str, value) -> None:
+        # Saved after every part, so a call stopped at its time limit keeps what finished.
+        print(part, value, flush=True)
+        common.write(name, result, out)
     for num_envs in [int(n) for n in args.envs.split(",")]:
         if "raw" in parts:
             env = bench_env.make(args.env, num_envs, False, jax.random.key(0))
             result["parts"].setdefault("raw", []).append(bench_env.measure(env, 100, 3))
-            print("raw", result["parts"]["raw"][-1], flush=True)
+            report("raw", result["parts"]["raw"][-1])
         if "ours" in parts:
             ours = time_ours(args.env, num_envs, fast_config(num_envs), 1, 2, args.calls)
             result["parts"].setdefault("ours", []).append(ours)
-            print("ours", ours, flush=True)
+            report("ours", ours)
         if "tcrl" in parts:
             # Same envs and minibatch count per group as `ours`: 16 steps per env.
             steps = num_envs * 16
@@ -161,26 +167,25 @@ def main() -> None:
                 total_env_steps=steps * 1000, steps_per_collect=steps,
                 minibatch_size=steps // 16, epochs=4), 2, args.calls)
             result["parts"].setdefault("tcrl", []).append(tcrl)
-            print("tcrl", tcrl, flush=True)
+            report("tcrl", tcrl)
         if "brax" in parts:
             result["parts"].setdefault("brax", []).append(time_brax(args.env, num_envs))
-            print("brax", result["parts"]["brax"][-1], flush=True)
+            report("brax", result["parts"]["brax"][-1])
     if "vmapped" in parts:
         paper = PPOConfig()
         one = time_ours(args.env, 64, paper, 1, 4, args.calls)
         many = time_ours(args.env, 64, paper, args.runs, 4, args.calls)
         result["parts"]["vmapped"] = {"one_run": one, "many_runs": many,
                                       "speedup": many["env_steps_per_s"] / one["env_steps_per_s"]}
-        print("vmapped", result["parts"]["vmapped"], flush=True)
+        report("vmapped", result["parts"]["vmapped"])
         if "tcrl" in parts:  # the paper's TCRL iteration: 32 + 32 envs, 2,048 + 2,048 steps
             tcrl = time_tcrl(args.env, 64, PPOConfig(steps_per_collect=4096), 4, args.calls)
             ppo_iteration = float(np.median(one["call_s"])) / 4
             result["parts"]["paper_iteration"] = {
                 "ppo_seconds_per_iteration": ppo_iteration, "tcrl": tcrl,
                 "tcrl_over_ppo": tcrl["seconds_per_iteration"] / ppo_iteration}
-            print("paper_iteration", result["parts"]["paper_iteration"], flush=True)
-    path = common.write(f"bench_ppo_{args.env}_{args.tag}", result, pathlib.Path(args.out))
-    print(f"wrote {path}")
+            report("paper_iteration", result["parts"]["paper_iteration"])
+    print(f"wrote {common.write(name, result, out)}")
 
 
 if __name__ == "__main__":
