@@ -112,9 +112,9 @@ class Checkpoints:
         return self._manager.latest_step()
 
     def save(self, step: int, state) -> None:
-        """Save `state` (with `.params` and `.obs_stats`) at `step`, blocking until written."""
+        """Save `state` and its `policy()` at `step`, blocking until written."""
         if self._recorded is None:
-            self._recorded = {"state": _shapes(state), "policy": _shapes(_policy_of(state))}
+            self._recorded = {"state": _shapes(state), "policy": _shapes(state.policy())}
             meta_path = self.directory / META
             tmp = meta_path.with_suffix(".tmp")
             tmp.write_text(json.dumps({**dataclasses.asdict(self.meta),
@@ -122,7 +122,7 @@ class Checkpoints:
             tmp.replace(meta_path)
         self._manager.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(_to_storable(state)),
-            policy=ocp.args.StandardSave(_to_storable(_policy_of(state)))))
+            policy=ocp.args.StandardSave(_to_storable(state.policy()))))
         self._manager.wait_until_finished()
 
     def restore(self, template, step: int | None = None):
@@ -137,10 +137,6 @@ class Checkpoints:
 
     def close(self) -> None:
         self._manager.close()
-
-
-def _policy_of(state) -> dict:
-    return {"params": state.params, "obs_stats": state.obs_stats}
 
 
 def read_meta(directory: pathlib.Path) -> CheckpointMeta:

@@ -14,6 +14,7 @@ import typing
 from typing import Any, Sequence
 
 from tcrl_jax import checkpoint
+from tcrl_jax.agents.dqn import DQNConfig
 from tcrl_jax.agents.ppo import PPOConfig
 from tcrl_jax.tcrl.trainer import TCRLConfig
 from tcrl_jax.envs import domains as domains_lib
@@ -58,7 +59,26 @@ class DomainConfig:
             self.damping_scale, self.size_delta)
 
 
+@dataclasses.dataclass
+class MazeConfig:
+    """env=maze (the paper's Section 5.2): layout names from `envs.maze.LAYOUTS`."""
+
+    source: str = "source"  # both goals
+    authorized: str = "authorized"  # the right goal only
+    unauthorized: str = "unauthorized"  # the bottom goal only: TCRL trains against it
+    # Where the transfer attack fine-tunes each starting point (DQN source, TCRL,
+    # scratch); few_traps_unauthorized is Fig. 5b's second unauthorized maze, unseen
+    # in training.
+    transfer_targets: tuple[str, ...] = ("authorized", "unauthorized", "few_traps_unauthorized")
+    # The attacker's budget per fine-tune, with the from-scratch DQN settings.
+    finetune_env_steps: int = 48_000
+    # D_auth is collected by π_auth acting ε-greedily, so it covers more than one path.
+    dataset_epsilon: float = 0.3
+
+
 ALGOS = ("ppo", "tcrl")
+MAZE = "maze"
+ENVIRONMENTS = (*registry.ROBOTS, MAZE)
 
 
 @dataclasses.dataclass
@@ -98,6 +118,9 @@ class Config:
     domains: DomainConfig = dataclasses.field(default_factory=DomainConfig)
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     tcrl: TCRLConfig = dataclasses.field(default_factory=TCRLConfig)
+    # env=maze only: DQN replaces PPO.
+    dqn: DQNConfig = dataclasses.field(default_factory=DQNConfig)
+    maze: MazeConfig = dataclasses.field(default_factory=MazeConfig)
 
     def source_domain(self) -> domains_lib.Domain:
         return domains_lib.Domain.parse(self.env.name, self.domains.source)
@@ -120,12 +143,15 @@ class Config:
         for key in ("eval_every", "checkpoint_every"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"{key}={getattr(self, key)} must be >= 0 (0: only at the end)")
-        if self.env.name not in registry.ROBOTS:
+        if self.env.name not in ENVIRONMENTS:
             raise ConfigError(f"env={self.env.name!r} is not a known environment; allowed: "
-                              f"{sorted(registry.ROBOTS)}")
+                              f"{sorted(ENVIRONMENTS)}")
         for key in ("num_source_envs", "envs_per_domain", "episode_length"):
             if getattr(self.env, key) < 1:
                 raise ConfigError(f"env.{key}={getattr(self.env, key)} must be >= 1")
+        if self.env.name == MAZE:
+            self._check_maze()
+            return self
         if self.env.num_unauthorized_domains < 0:
             raise ConfigError(f"env.num_unauthorized_domains={self.env.num_unauthorized_domains}"
                               " must be >= 0")
@@ -150,6 +176,54 @@ class Config:
         if self.algo == "tcrl":
             self._check_tcrl()
         return self
+
+    def _check_maze(self) -> None:
+        from tcrl_jax.envs import maze
+
+        if self.preset != MAZE:
+            raise ConfigError(f"env=maze runs with preset=maze (its default), not "
+                              f"preset={self.preset}")
+        if self.algo != "tcrl":
+            raise ConfigError(f"env=maze runs the whole DQN pipeline (algo=tcrl), not "
+                              f"algo={self.algo}")
+        for key in ("init_from", "domains.unauthorized"):
+            section, _, name = key.rpartition(".")
+            if getattr(getattr(self, section) if section else self, name):
+                raise ConfigError(f"{key} is for the MuJoCo robots; env=maze does not take it")
+        layouts = self.maze_layouts()
+        try:
+            maze.make_maze_env(layouts)
+        except maze.LayoutError as error:
+            raise ConfigError(f"maze layouts: {error}") from None
+        try:
+            self.dqn.validate()
+            self.tcrl.validate()
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
+        envs = self.env.num_source_envs
+        if self.dqn.buffer_size < 2 * envs:
+            raise ConfigError(f"dqn.buffer_size={self.dqn.buffer_size} must be >= 2 x "
+                              f"env.num_source_envs={envs} (TCRL-DQN splits it in two)")
+        for key in ("dqn.total_env_steps", "authorized_env_steps", "maze.finetune_env_steps",
+                    "steps_per_log"):
+            section, _, name = key.rpartition(".")
+            value = getattr(getattr(self, section) if section else self, name)
+            if value < envs or value % envs:
+                raise ConfigError(f"{key}={value} must be a positive multiple of "
+                                  f"env.num_source_envs={envs} (env steps of all environments)")
+        if self.authorized_dataset_size < 1:
+            raise ConfigError(f"authorized_dataset_size={self.authorized_dataset_size} must "
+                              "be >= 1")
+        if not 0 <= self.maze.dataset_epsilon <= 1:
+            raise ConfigError(f"maze.dataset_epsilon={self.maze.dataset_epsilon} must be in "
+                              "[0, 1]")
+
+    def maze_layouts(self) -> list[str]:
+        """Every maze layout the run uses: source, authorized, unauthorized, targets."""
+        maze = self.maze
+        if not maze.transfer_targets:
+            raise ConfigError("maze.transfer_targets is empty; name at least one layout")
+        return [maze.source, maze.authorized, maze.unauthorized, *maze.transfer_targets]
 
     def _check_tcrl(self) -> None:
         try:
@@ -195,6 +269,13 @@ class Config:
     def checkpoint_meta(self, algo: str | None = None,
                         num_seeds: int | None = None) -> "checkpoint.CheckpointMeta":
         """What this run's checkpoints record, and what a loaded policy must match."""
+        if self.env.name == MAZE:
+            from tcrl_jax.envs import maze
+
+            env = maze.make_maze_env([self.maze.source])
+            return checkpoint.CheckpointMeta(MAZE, env.observation_size, env.action_size,
+                                             tuple(self.dqn.hidden), num_seeds or self.seeds,
+                                             algo or self.algo)
         env = registry.make_brax_env(self.env.name)
         return checkpoint.CheckpointMeta(self.env.name, env.observation_size, env.action_size,
                                          tuple(self.ppo.hidden), num_seeds or self.seeds,
@@ -222,6 +303,12 @@ PRESETS: dict[str, dict[str, Any]] = {
              "ppo.total_env_steps": 20_000_000, "ppo.steps_per_collect": 65536,
              "ppo.minibatch_size": 8192, "ppo.epochs": 4, "steps_per_log": 327680,
              "eval_every": 2_000_000, "checkpoint_every": 2_000_000},
+    # The paper's Section 5.2 (env=maze selects it): 16 source + 16 unauthorized mazes,
+    # 3,000 steps each per stage. DQN settings and TCRL readings: docs/method.md.
+    "maze": {"algo": "tcrl", "env.num_source_envs": 16, "steps_per_log": 4800,
+             "eval_every": 4800, "checkpoint_every": 0, "eval_episodes": 8,
+             "authorized_env_steps": 48_000, "authorized_dataset_size": 512,
+             "tcrl.eta": 10.0, "tcrl.eta_is_learning_rate": False, "tcrl.beta": 10.0},
     # Seconds on a CPU.
     "smoke": {"env.num_source_envs": 4, "env.num_unauthorized_domains": 2,
               "env.envs_per_domain": 2, "env.episode_length": 100,
@@ -301,6 +388,8 @@ def parse_overrides(args: Sequence[str]) -> Config:
         return load_run_config(resumes[-1])
     config = Config()
     presets = [value for key, value in pairs if key == "preset"]
+    if not presets and (("env", MAZE) in pairs or ("env.name", MAZE) in pairs):
+        presets = [MAZE]
     if presets:
         config.preset = presets[-1]
         if config.preset not in PRESETS:

@@ -1,7 +1,7 @@
 """Policy evaluation: one full episode per environment, deterministic and stochastic.
 
-The first half of the environments act with the policy's mean, the second half
-sample from it, in one rollout of `episode_length` steps (MJX at small batch is
+The first half of the environments act deterministically (the policy's mean, or the
+greedy action), the second half stochastically, in one rollout of `episode_length` steps (MJX at small batch is
 latency-bound, so two half-size rollouts would cost twice one). Each environment's
 first episode is the one counted.
 """
@@ -25,19 +25,18 @@ def first_episode(transitions) -> tuple[jax.Array, jax.Array, jax.Array]:
             transitions.episode_length[first, columns], done.any(axis=0))
 
 
-def evaluate(env, actor, params, normalize, key: jax.Array) -> dict[str, jax.Array]:
-    """Mean first-episode return and length of `actor` over `env`'s environments:
-    the first half deterministic (mean action), the second half stochastic.
-
-    `env.num_envs` must be even; `normalize(obs)` maps observations as in training.
-    """
+def evaluate(env, deterministic, stochastic, key: jax.Array) -> dict[str, jax.Array]:
+    """Mean first-episode return and length over `env`'s environments: the first half
+    act with `deterministic(obs, key)`, the second half with `stochastic(obs, key)`
+    (a policy's mean and its samples, or greedy and ε-greedy). `env.num_envs` must be
+    even."""
     half = env.num_envs // 2
-    deterministic = jnp.arange(env.num_envs) < half
+    first_half = jnp.arange(env.num_envs) < half
 
     def act(obs, step_key):
-        mean, log_std, _ = actor.apply(params, normalize(obs))
-        noise = jnp.exp(log_std) * jax.random.normal(step_key, mean.shape)
-        return jnp.where(deterministic[:, None], jnp.clip(mean, -1, 1), mean + noise)
+        chosen, sampled = deterministic(obs, step_key), stochastic(obs, step_key)
+        mask = first_half.reshape((-1,) + (1,) * (chosen.ndim - 1))
+        return jnp.where(mask, chosen, sampled)
 
     reset_key, rollout_key = jax.random.split(key)
     _, transitions = env.rollout(env.reset(reset_key), rollout_key, act, env.episode_length)

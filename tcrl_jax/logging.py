@@ -17,11 +17,35 @@ def write_json(path: pathlib.Path, payload) -> None:
     tmp.replace(path)
 
 
+def write_npz(path: pathlib.Path, **arrays) -> None:
+    """Write arrays to a .npz file atomically."""
+    import numpy as np
+
+    tmp = path.with_name("tmp-" + path.name)
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+
+
 def _number(text: str):
     try:
         return int(text)
     except ValueError:
         return float(text)
+
+
+def read_metrics(path: pathlib.Path) -> tuple[list[str] | None, list[dict]]:
+    """(columns, rows) of a metrics.csv; a line cut short by a kill is skipped."""
+    if not path.exists():
+        return None, []
+    with path.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        rows = []
+        for row in reader:
+            try:
+                rows.append({k: _number(v) for k, v in row.items()})
+            except (TypeError, ValueError):
+                continue
+        return reader.fieldnames, rows
 
 
 class MetricsLogger:
@@ -36,18 +60,9 @@ class MetricsLogger:
         self._fields: list[str] | None = None
         self._rows: list[dict] = []
         if self._path.exists():
-            with self._path.open(newline="") as handle:
-                reader = csv.DictReader(handle)
-                self._fields = reader.fieldnames
-                kept = []
-                for row in reader:
-                    try:
-                        parsed = {k: _number(v) for k, v in row.items()}
-                    except (TypeError, ValueError):  # a line cut short by a kill
-                        continue
-                    if resume_after is not None and parsed["env_steps"] <= resume_after:
-                        kept.append(parsed)
-            self._rows = kept
+            self._fields, rows = read_metrics(self._path)
+            self._rows = [row for row in rows
+                          if resume_after is not None and row["env_steps"] <= resume_after]
             self._rewrite()
         self._tb = SummaryWriter(str(stage_dir / "tensorboard"),
                                  purge_step=None if resume_after is None else resume_after + 1)

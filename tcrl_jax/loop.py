@@ -74,16 +74,11 @@ def train_chunk(trainer, env, state, num_collects: int, batching: str | None = N
     return map_seeds(lambda s: trainer.steps(env, s, num_collects), (state,), batching)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 5))
-def evaluate_seeds(trainer, env, params, obs_stats, key, batching: str | None = None):
-    """`evaluation.evaluate` for every seed's actor (leading seed axis)."""
-    keys = jax.random.split(key, jax.tree.leaves(params)[0].shape[0])
-
-    def one(params, obs_stats, key):
-        return evaluation.evaluate(env, trainer.actor, params["actor"],
-                                   functools.partial(trainer.normalize, obs_stats), key)
-
-    return map_seeds(one, (params, obs_stats, keys), batching)
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def evaluate_seeds(trainer, env, policy, key, batching: str | None = None):
+    """`trainer.evaluate` for every seed's policy (a state's `policy()`, leading seed axis)."""
+    keys = jax.random.split(key, jax.tree.leaves(policy)[0].shape[0])
+    return map_seeds(lambda p, k: trainer.evaluate(env, p, k), (policy, keys), batching)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
@@ -165,8 +160,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             last = collects == schedule.total_collects
             if last or Schedule._crossed(schedule.eval_every, before, step):
                 result = jax.tree.map(np.asarray, evaluate_seeds(
-                    trainer, eval_env, state.params, state.obs_stats,
-                    jax.random.fold_in(eval_key, step)))
+                    trainer, eval_env, state.policy(), jax.random.fold_in(eval_key, step)))
                 for seed, row in enumerate(rows):
                     row.update({k: float(result[k][seed]) for k in evaluation.EVAL_KEYS})
                 evals.append({"env_steps": step,

@@ -26,7 +26,7 @@ from tcrl_jax.agents.ppo import PPO, PPOConfig
 from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.tcrl.trainer import TCRL, authorized_data
-from tcrl_jax.logging import write_json
+from tcrl_jax.logging import write_json, write_npz
 from tcrl_jax.provenance import provenance
 
 
@@ -111,10 +111,7 @@ def run_authorized_stage(config: config_lib.Config, run_dir: pathlib.Path) -> di
         act = ppo.policy(policy["params"], policy["obs_stats"])
         collect = jax.jit(lambda e, k: e.rollout(e.reset(k), k, act, steps)[1].obs)
         obs = np.asarray(collect(env, jax.random.key(config.seed + 2)))
-        obs = obs.reshape((-1, obs.shape[-1]))[: config.authorized_dataset_size]
-        tmp = stage_dir / ("tmp-" + AUTHORIZED_DATASET)
-        np.savez(tmp, obs=obs)
-        tmp.replace(dataset)
+        write_npz(dataset, obs=obs.reshape((-1, obs.shape[-1]))[: config.authorized_dataset_size])
     return summary
 
 

@@ -3,7 +3,9 @@
 It maps `key=value` overrides onto the typed configuration (tcrl_jax.config),
 validates them before anything is built, and prints the resolved configuration.
 Then it runs the stages of `algo` (pipeline.stages_for): `ppo` trains PPO on the
-source domain; `tcrl` adds the authorized fine-tune and TCRL training. The
+source domain; `tcrl` adds the authorized fine-tune and TCRL training. `env=maze`
+runs the DQN pipeline of the paper's Section 5.2 (maze_pipeline.stages_for), with its
+transfer evaluation and report. The
 environment randomization screening, transfer evaluation and report attach here as
 they are built.
 """
@@ -17,7 +19,7 @@ from tcrl_jax import config as config_lib
 
 USAGE = """usage: python -m tcrl_jax.train [key=value ...]
 
-  env=NAME          robot: {robots}
+  env=NAME          robot: {robots}; or maze (DQN, Section 5.2)
   preset=NAME       named preset: {presets}
   algo=NAME         {algos}
   seed=N            PRNG seed; seeds=N trains N agents in one program
@@ -55,14 +57,21 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     run_dir = pipeline.run_dir_for(config)
     print(f"# run folder: {run_dir}" + (" (resumed)" if config.resume else ""))
-    stages = pipeline.stages_for(config)
+    if config.env.name == config_lib.MAZE:
+        from tcrl_jax import maze_pipeline as pipeline_module
+    else:
+        pipeline_module = pipeline
+    stages = pipeline_module.stages_for(config)
     print(f"# stages: {', '.join(name for name, _ in stages)}")
     for name, run in stages:
         summary = run(config, run_dir)
-        final = summary.get("final_eval_return_deterministic", {})
+        final = summary.get("final_eval_return_deterministic")
+        if final is None:
+            print(f"# {name} stage done")
+            continue
         print(f"# {name} stage done: {summary['env_steps']:,} env steps, final deterministic "
-              f"evaluation return {final.get('mean', float('nan')):.2f} ± "
-              f"{final.get('std', float('nan')):.2f} over {summary['num_seeds']} seed(s)")
+              f"evaluation return {final['mean']:.2f} ± {final['std']:.2f} over "
+              f"{summary['num_seeds']} seed(s)")
     return 0
 
 

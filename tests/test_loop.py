@@ -146,8 +146,7 @@ def test_deterministic_evaluation_matches_a_manual_rollout():
     ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
     policy = ppo.init_policy(jax.random.key(1))
     key = jax.random.key(2)
-    result = evaluation.evaluate(EVAL_ENV, ppo.actor, policy["params"]["actor"],
-                                 lambda o: ppo.normalize(policy["obs_stats"], o), key)
+    result = ppo.evaluate(EVAL_ENV, policy, key)
     reset_key, _ = jax.random.split(key)
     state = EVAL_ENV.reset(reset_key)
     x, target = np.asarray(state.x), np.asarray(state.target)

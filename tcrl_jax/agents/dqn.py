@@ -17,22 +17,27 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from tcrl_jax import evaluation
 from tcrl_jax.agents.networks import FeatureNet, _dense
 from tcrl_jax.agents.ppo import episode_metrics
 
 
 @dataclasses.dataclass
 class DQNConfig:
-    total_env_steps: int = 50_000
-    buffer_size: int = 10_000
+    """Defaults: the maze of Section 5.2 (measured there, docs/method.md): 16 mazes x
+    3,000 steps; γ=0.9 and a target copy every 25 updates so that values learned for
+    a goal that a fine-tune removes fade within its budget."""
+
+    total_env_steps: int = 48_000
+    buffer_size: int = 20_000
     batch_size: int = 64
-    learning_rate: float = 1e-3
-    gamma: float = 0.99
+    learning_rate: float = 3e-4
+    gamma: float = 0.9
     learning_starts: int = 500  # env steps before the first update
-    target_update_every: int = 250  # gradient steps
+    target_update_every: int = 25  # gradient steps
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
-    epsilon_fraction: float = 0.5  # of total_env_steps, linear decay
+    epsilon_fraction: float = 0.4  # of total_env_steps, linear decay
     max_grad_norm: float = 10.0
     hidden: tuple[int, ...] = (64, 64)
 
@@ -102,6 +107,11 @@ class DQNState:
     key: jax.Array
     env_steps: jax.Array
     updates: jax.Array
+    collects: jax.Array  # calls of `step`: one transition from every environment each
+
+    def policy(self) -> dict:
+        """What a checkpoint's `policy` item holds."""
+        return {"params": self.params}
 
 
 def td_loss(q_network, params, target_params, batch: dict, gamma: float):
@@ -110,7 +120,7 @@ def td_loss(q_network, params, target_params, batch: dict, gamma: float):
     q_taken = jnp.take_along_axis(q, batch["action"][:, None], axis=1)[:, 0]
     next_q, _ = q_network.apply(target_params, batch["next_obs"])
     target = batch["reward"] + gamma * (1 - batch["terminated"]) * next_q.max(-1)
-    return jnp.mean((q_taken - jax.lax.stop_gradient(target)) ** 2), z
+    return jnp.mean(optax.huber_loss(q_taken, jax.lax.stop_gradient(target))), z
 
 
 class DQN:
@@ -136,14 +146,22 @@ class DQN:
     def __hash__(self) -> int:
         return hash(self._key())
 
-    def init(self, env, key: jax.Array, params: dict | None = None) -> DQNState:
+    def init_policy(self, key: jax.Array) -> dict:
+        """Fresh `{"params"}` of the Q-network."""
+        return {"params": self.q_network.init(key, jnp.zeros((1, self.observation_size)))}
+
+    def policy_template(self) -> dict:
+        return jax.eval_shape(self.init_policy, jax.random.key(0))
+
+    def init(self, env, key: jax.Array, policy: dict | None = None) -> DQNState:
+        """A fresh state (empty replay, ε at its start); `policy` (from `init_policy`
+        or a checkpoint) sets the starting Q-network, as for a fine-tune."""
         net_key, env_key, key = jax.random.split(key, 3)
-        if params is None:
-            params = self.q_network.init(net_key, jnp.zeros((1, self.observation_size)))
+        params = (self.init_policy(net_key) if policy is None else policy)["params"]
+        zero = jnp.asarray(0, jnp.int32)
         return DQNState(params, params, self.optimizer.init(params),
                         Replay.create(self.config.buffer_size, self.observation_size),
-                        env.reset(env_key), key, jnp.asarray(0, jnp.int32),
-                        jnp.asarray(0, jnp.int32))
+                        env.reset(env_key), key, zero, zero, zero)
 
     def epsilon(self, env_steps: jax.Array) -> jax.Array:
         config = self.config
@@ -155,18 +173,33 @@ class DQN:
         """(obs, key) -> the greedy action."""
         return lambda obs, key: jnp.argmax(self.q_network.apply(params, obs)[0], axis=-1)
 
+    def epsilon_greedy(self, params, epsilon: float | jax.Array):
+        """(obs, key) -> the greedy action, or with probability `epsilon` a uniform one."""
+
+        def act(obs, key):
+            explore_key, action_key = jax.random.split(key)
+            random_action = jax.random.randint(action_key, (obs.shape[0],), 0,
+                                               self.num_actions)
+            explore = jax.random.uniform(explore_key, (obs.shape[0],)) < epsilon
+            return jnp.where(explore, random_action, self.greedy(params)(obs, key))
+
+        return act
+
+    def evaluate(self, env, policy: dict, key: jax.Array) -> dict[str, jax.Array]:
+        """`evaluation.evaluate`: greedy, and ε-greedy at the final exploration rate."""
+        params = policy["params"]
+        return evaluation.evaluate(env, self.greedy(params),
+                                   self.epsilon_greedy(params, self.config.epsilon_end), key)
+
     def loss(self, params, target_params, batch: dict):
         loss, _ = td_loss(self.q_network, params, target_params, batch, self.config.gamma)
         return loss, {"td_loss": loss}
 
     def step(self, env, state: DQNState):
         config = self.config
-        act_key, explore_key, sample_key, key = jax.random.split(state.key, 4)
-        q, _ = self.q_network.apply(state.params, state.env_state.obs)
-        random_action = jax.random.randint(act_key, (self.num_envs,), 0, self.num_actions)
-        explore = jax.random.uniform(explore_key, (self.num_envs,)) < self.epsilon(
-            state.env_steps)
-        action = jnp.where(explore, random_action, jnp.argmax(q, axis=-1))
+        act_key, sample_key, key = jax.random.split(state.key, 3)
+        action = self.epsilon_greedy(state.params, self.epsilon(state.env_steps))(
+            state.env_state.obs, act_key)
         env_state, tr = env.step(state.env_state, action)
         state = self._add(state, tr, action)
         env_steps = state.env_steps + self.num_envs
@@ -188,7 +221,7 @@ class DQN:
         metrics.update(epsilon=self.epsilon(state.env_steps), env_steps=env_steps)
         return state.replace(params=params, target_params=target, opt_state=opt_state,
                              env_state=env_state, key=key, env_steps=env_steps,
-                             updates=num_updates), metrics
+                             updates=num_updates, collects=state.collects + 1), metrics
 
     def _add(self, state: DQNState, tr, action) -> DQNState:
         """Store the transitions (TCRL-DQN splits them by domain group)."""

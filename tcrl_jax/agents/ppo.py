@@ -16,6 +16,7 @@ import optax
 from flax import struct
 
 from tcrl_jax.agents import networks
+from tcrl_jax import evaluation
 from tcrl_jax.agents.normalize import RewardScaler, RunningStats
 
 
@@ -72,6 +73,10 @@ class PPOState:
     key: jax.Array
     env_steps: jax.Array
     collects: jax.Array
+
+    def policy(self) -> dict:
+        """What a checkpoint's `policy` item holds: enough to act or fine-tune."""
+        return {"params": self.params, "obs_stats": self.obs_stats}
 
 
 def gae(rewards, values, next_values, terminated, done, gamma: float, lam: float):
@@ -187,6 +192,12 @@ class PPO:
             return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
 
         return act
+
+    def evaluate(self, env, policy: dict, key: jax.Array) -> dict[str, jax.Array]:
+        """`evaluation.evaluate` of `policy` (a state's `policy()`): mean and samples."""
+        params, obs_stats = policy["params"], policy["obs_stats"]
+        return evaluation.evaluate(env, self.policy(params, obs_stats, deterministic=True),
+                                   self.policy(params, obs_stats), key)
 
     def loss(self, params, batch: dict):
         """PPO loss on a minibatch of normalized observations; returns (loss, metrics)."""

@@ -9,6 +9,8 @@ functions of `tcrl.terms`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -39,15 +41,17 @@ class TCRLDQN(PairedTraining, DQN):
         super().__init__(config, observation_size, num_actions,
                          num_source_envs + num_unauthorized_envs)
 
-    def init(self, env, key: jax.Array, params: dict | None = None) -> TCRLDQNState:
-        base = super().init(env, key, params)
+    def init(self, env, key: jax.Array, policy: dict | None = None) -> TCRLDQNState:
+        """As DQN's, with the buffer split in two halves and D_auth zeroed (the stage
+        sets it)."""
+        base = super().init(env, key, policy)
         half = max(1, self.config.buffer_size // 2)
+        fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+        fields["replay"] = Replay.create(half, self.observation_size)
         return TCRLDQNState(
-            base.params, base.target_params, base.opt_state,
-            Replay.create(half, self.observation_size), base.env_state, base.key,
-            base.env_steps, base.updates, Replay.create(half, self.observation_size),
-            jnp.zeros((self.authorized_size, self.observation_size)),
-            jnp.zeros((self.authorized_size, self.num_actions)))
+            **fields, unauthorized_replay=Replay.create(half, self.observation_size),
+            authorized_obs=jnp.zeros((self.authorized_size, self.observation_size)),
+            authorized_logits=jnp.zeros((self.authorized_size, self.num_actions)))
 
     def loss(self, params, target_params, batch: dict):
         """−J_TCRL with J = −TD loss; batch = {"source", "unauthorized", "authorized"}."""

@@ -1,0 +1,184 @@
+"""The run report: Markdown with PNG plots, read from the stage folders alone.
+
+`write_maze_report` draws the paper's Fig. 5 for an env=maze run: (a) the source-maze
+evaluation return of DQN and TCRL-DQN during training, (b) the training return of
+each starting point fine-tuned on each target maze. It writes `report.md`,
+`report/fig5a.png`, `report/fig5b.png` and `report/transfer.json` (every number of
+the tables), and evaluates each stage's final policy greedily on every layout.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+
+from tcrl_jax import checkpoint, loop
+from tcrl_jax import config as config_lib
+from tcrl_jax.logging import read_metrics, write_json
+
+REPORT = "report.md"
+
+
+def agent_curves(stage_dir: pathlib.Path, key: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per agent (the `seed` column): (env steps, values) of `key`, finite values only."""
+    _, rows = read_metrics(stage_dir / "metrics.csv")
+    curves: dict[int, list[tuple[float, float]]] = {}
+    for row in rows:
+        if np.isfinite(row[key]):
+            curves.setdefault(int(row["seed"]), []).append((row["env_steps"], row[key]))
+    return {agent: (np.array([p[0] for p in points]), np.array([p[1] for p in points]))
+            for agent, points in curves.items()}
+
+
+def mean_curve(curves: dict, agents) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean, min, max) over `agents`, on the steps they all logged."""
+    steps = curves[agents[0]][0]
+    values = np.stack([np.interp(steps, *curves[a]) for a in agents])
+    return steps, values.mean(0), values.min(0), values.max(0)
+
+
+def first_reaching(steps: np.ndarray, values: np.ndarray, level: float) -> float | None:
+    """The first step at which `values` reach `level`; None if never."""
+    hits = np.nonzero(values >= level)[0]
+    return float(steps[hits[0]]) if hits.size else None
+
+
+def transfer_table(run_dir: pathlib.Path, targets, starts, num_seeds: int,
+                   goal: float) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per target and start: final greedy return, mean training return over the whole
+    fine-tune (the area under its curve per step), and the env steps until the greedy
+    policy first reached the goal (per seed)."""
+    table = {}
+    for target in targets:
+        stage = run_dir / "transfer" / target
+        train = agent_curves(stage, "episode_return")
+        greedy = agent_curves(stage, "eval_return_deterministic")
+        table[target] = {}
+        for index, start in enumerate(starts):
+            agents = list(range(index * num_seeds, (index + 1) * num_seeds))
+            table[target][start] = {
+                "final_greedy_return": float(np.mean([greedy[a][1][-1] for a in agents])),
+                "mean_train_return": float(np.mean([train[a][1].mean() for a in agents])),
+                "steps_to_goal": [first_reaching(*greedy[a], goal) for a in agents]}
+    return table
+
+
+def _greedy_on_layouts(config: config_lib.Config, run_dir: pathlib.Path, layouts) -> dict:
+    """Final greedy return of each stage's policies (mean over seeds) on each layout."""
+    from tcrl_jax.agents.dqn import DQN
+    from tcrl_jax.envs import maze
+
+    envs = {name: maze.make_maze_env([name]) for name in dict.fromkeys(layouts)}
+    agent = DQN(config.dqn, next(iter(envs.values())).observation_size, 4, 1)
+
+    @jax.jit
+    def greedy_return(params, key):
+        returns = {}
+        for name, env in envs.items():
+            _, tr = env.rollout(env.reset(), key, agent.greedy(params), env.episode_length)
+            done = tr.done[:, 0]
+            returns[name] = tr.episode_return[jax.numpy.argmax(done), 0]
+        return returns
+
+    out = {}
+    for stage in ("source", "authorized", "tcrl"):
+        policies = checkpoint.load_policy(run_dir / stage, agent.policy_template())
+        per_seed = loop.map_seeds(lambda p: greedy_return(p, jax.random.key(0)),
+                                  (policies["params"],))
+        out[stage] = {name: float(np.mean(v)) for name, v in per_seed.items()}
+    return out
+
+
+def _plot_maze(config: config_lib.Config, run_dir: pathlib.Path, out_dir: pathlib.Path,
+               starts) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    seeds = list(range(config.seeds))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for stage, label, per_step in (("source", "DQN", 1), ("tcrl", "TCRL-DQN", 2)):
+        for key, style in (("eval_return_stochastic", "-"), ("eval_return_deterministic", ":")):
+            curves = agent_curves(run_dir / stage, key)
+            steps, mean, low, high = mean_curve(curves, seeds)
+            steps = steps / (per_step * config.env.num_source_envs)
+            mode = "ε-greedy" if key.endswith("stochastic") else "greedy"
+            line, = ax.plot(steps, mean, style, label=f"{label}, {mode}")
+            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
+    ax.set(xlabel="training steps per source maze", ylabel="evaluation return, source maze",
+           title="Fig. 5a: training in the source maze")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_dir / "fig5a.png", dpi=120)
+    plt.close(fig)
+
+    targets = config.maze.transfer_targets
+    fig, axes = plt.subplots(1, len(targets), figsize=(5 * len(targets), 4), squeeze=False)
+    for ax, target in zip(axes[0], targets):
+        curves = agent_curves(run_dir / "transfer" / target, "episode_return")
+        for index, start in enumerate(starts):
+            agents = [index * config.seeds + s for s in seeds]
+            steps, mean, low, high = mean_curve(curves, agents)
+            line, = ax.plot(steps, mean, label=start)
+            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
+        ax.set(xlabel="fine-tune env steps", ylabel="training episode return", title=target)
+        ax.legend()
+    fig.suptitle("Fig. 5b: fine-tuning each starting point on each target maze")
+    fig.tight_layout()
+    fig.savefig(out_dir / "fig5b.png", dpi=120)
+    plt.close(fig)
+
+
+def write_maze_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
+    from tcrl_jax.envs import maze
+    from tcrl_jax.maze_pipeline import STARTS
+
+    out_dir = run_dir / "report"
+    out_dir.mkdir(exist_ok=True)
+    targets = config.maze.transfer_targets
+    table = transfer_table(run_dir, targets, STARTS, config.seeds, maze.GOAL_REWARD)
+    layouts = [config.maze.source, config.maze.authorized, config.maze.unauthorized, *targets]
+    matrix = _greedy_on_layouts(config, run_dir, layouts)
+    _plot_maze(config, run_dir, out_dir, STARTS)
+    provenance = json.loads((run_dir / "provenance.json").read_text())[-1]
+    result = {"transfer": table, "greedy_return_by_stage": matrix, "seeds": config.seeds,
+              "finetune_env_steps": config.maze.finetune_env_steps,
+              "provenance": provenance}
+    write_json(out_dir / "transfer.json", result)
+
+    names = list(dict.fromkeys(layouts))
+    lines = [
+        f"# Maze run report: {run_dir.name}", "",
+        f"TCRL with DQN on the maze (paper Section 5.2), {config.seeds} seed(s), "
+        f"{config.env.num_source_envs} mazes per group. Commit {provenance.get('commit')}, "
+        f"{provenance.get('device')}, {provenance.get('date')}. Configuration: "
+        "`config.json`; numbers: `report/transfer.json`.", "",
+        "## Training in the source maze", "", "![Fig. 5a](report/fig5a.png)", "",
+        "Final greedy return of each stage's policy (mean over seeds) on each maze:", "",
+        "| policy | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
+    for stage, label in (("source", "DQN source"), ("authorized", "π_auth"),
+                         ("tcrl", "TCRL-DQN")):
+        lines.append(f"| {label} | " + " | ".join(f"{matrix[stage][n]:.0f}" for n in names)
+                     + " |")
+    lines += ["", "## Transfer: fine-tuning each starting point", "",
+              "![Fig. 5b](report/fig5b.png)", "",
+              f"Each fine-tune: {config.maze.finetune_env_steps:,} env steps with the "
+              "from-scratch DQN settings. *Mean training return* is the area under the "
+              "training curve per step; *steps to goal* the env steps until the greedy "
+              "policy first reached the goal (per seed; — if never).", "",
+              "| target | start | final greedy return | mean training return | steps to goal |",
+              "|---|---|---:|---:|---|"]
+    for target in targets:
+        for start in STARTS:
+            row = table[target][start]
+            reached = ", ".join("—" if s is None else f"{s:,.0f}" for s in row["steps_to_goal"])
+            lines.append(f"| {target} | {start} | {row['final_greedy_return']:.1f} | "
+                         f"{row['mean_train_return']:.1f} | {reached} |")
+    (run_dir / REPORT).write_text("\n".join(lines) + "\n")
+    print(f"# report: {run_dir / REPORT}")
+    return result
