@@ -308,7 +308,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "maze": {"algo": "tcrl", "env.num_source_envs": 16, "steps_per_log": 4800,
              "eval_every": 4800, "checkpoint_every": 0, "eval_episodes": 8,
              "authorized_env_steps": 48_000, "authorized_dataset_size": 512,
-             "tcrl.eta": 10.0, "tcrl.eta_is_learning_rate": False, "tcrl.beta": 10.0},
+             "tcrl.eta": 10.0, "tcrl.eta_is_learning_rate": False, "tcrl.beta": 10.0,
+             "tcrl.lam": 1.0},
     # Seconds on a CPU.
     "smoke": {"env.num_source_envs": 4, "env.num_unauthorized_domains": 2,
               "env.envs_per_domain": 2, "env.episode_length": 100,

@@ -120,7 +120,7 @@ def td_loss(q_network, params, target_params, batch: dict, gamma: float):
     q_taken = jnp.take_along_axis(q, batch["action"][:, None], axis=1)[:, 0]
     next_q, _ = q_network.apply(target_params, batch["next_obs"])
     target = batch["reward"] + gamma * (1 - batch["terminated"]) * next_q.max(-1)
-    return jnp.mean(optax.huber_loss(q_taken, jax.lax.stop_gradient(target))), z
+    return jnp.mean((q_taken - jax.lax.stop_gradient(target)) ** 2), z
 
 
 class DQN:

@@ -1,0 +1,79 @@
+"""env=maze end to end with its default settings: the controllable transfer of the
+paper's Section 5.2, the report, stage skipping and resumption."""
+
+import json
+import pathlib
+import shutil
+
+import pytest
+
+from tcrl_jax import config as config_lib
+from tcrl_jax import train
+from tcrl_jax.envs import maze
+from tcrl_jax.logging import read_metrics
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> pathlib.Path:
+    root = tmp_path_factory.mktemp("maze_runs")
+    assert train.main(["env=maze", f"run_root={root}"]) == 0
+    (found,) = root.iterdir()
+    return found
+
+
+def test_the_pipeline_shows_controllable_transfer(run_dir):
+    result = json.loads((run_dir / "report" / "transfer.json").read_text())
+    table, by_stage = result["transfer"], result["greedy_return_by_stage"]
+    goal = maze.GOAL_REWARD
+    # The source policies perform in the source maze; TCRL there as well as DQN.
+    assert by_stage["source"]["source"] == goal and by_stage["tcrl"]["source"] == goal
+    # Plain DQN transfers to every target within the budget.
+    for target in table:
+        assert table[target]["dqn_source"]["final_greedy_return"] == goal, target
+    # TCRL: the authorized maze as well as ever, the unauthorized ones clearly worse
+    # than training from scratch (the area under the fine-tune curve).
+    assert table["authorized"]["tcrl"]["final_greedy_return"] == goal
+    for target in ("unauthorized", "few_traps_unauthorized"):
+        tcrl, scratch = table[target]["tcrl"], table[target]["scratch"]
+        assert tcrl["mean_train_return"] < scratch["mean_train_return"] - 10, target
+    for name in ("fig5a.png", "fig5b.png"):
+        assert (run_dir / "report" / name).stat().st_size > 10_000
+    report = (run_dir / "report.md").read_text()
+    assert "| unauthorized | tcrl |" in report and "fig5b.png" in report
+
+
+def test_a_rerun_skips_finished_stages_and_an_unfinished_one_is_redone(run_dir, tmp_path,
+                                                                        capsys):
+    copy = tmp_path / run_dir.name
+    shutil.copytree(run_dir, copy)
+    target = copy / "transfer" / "unauthorized"
+    before = read_metrics(target / "metrics.csv")[1]
+    # A kill during this stage: no summary, the checkpoint of its end not yet written.
+    (target / "summary.json").unlink()
+    shutil.rmtree(target / "checkpoints")
+    (copy / "report.md").unlink()
+    capsys.readouterr()
+    assert train.main([f"resume={copy}"]) == 0
+    out = capsys.readouterr().out
+    for stage in ("source", "authorized", "tcrl", "transfer/authorized"):
+        assert f"[{stage}] finished earlier" in out
+    assert "[transfer/unauthorized] finished earlier" not in out
+    assert read_metrics(target / "metrics.csv")[1] == before  # the same program, rerun
+    assert (copy / "report.md").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["env=maze", "algo=ppo"], "env=maze runs the whole DQN pipeline"),
+    (["env=maze", "preset=smoke"], "env=maze runs with preset=maze"),
+    (["env=maze", "maze.unauthorized=bottom"], "unknown maze layout 'bottom'"),
+    (["env=maze", "maze.transfer_targets="], "maze.transfer_targets is empty"),
+    (["env=maze", "dqn.total_env_steps=1000"], "must be a positive multiple of "
+                                               "env.num_source_envs=16"),
+    (["env=maze", "dqn.buffer_size=16"], "dqn.buffer_size=16 must be >= 2 x"),
+    (["env=maze", "dqn.gamma=1.5"], r"dqn.gamma=1.5 must be in \[0, 1\]"),
+    (["env=maze", "maze.dataset_epsilon=2"], "maze.dataset_epsilon=2.0 must be in"),
+    (["env=maze", "init_from=runs/x"], "init_from is for the MuJoCo robots"),
+])
+def test_bad_maze_settings_are_refused_before_anything_runs(args, message):
+    with pytest.raises(config_lib.ConfigError, match=message):
+        config_lib.parse_overrides(args)
