@@ -71,7 +71,7 @@ def time_tcrl(robot: str, num_envs: int, config: PPOConfig, collects: int, calls
     env = bench_env.make(robot, num_envs, True, jax.random.key(0))
     half = num_envs // 2
     trainer = TCRL(config, TCRLConfig(), env.observation_size, env.action_size, half, half,
-                   authorized_size=2048)
+                   authorized_size=max(2048, config.minibatch_size))
     keys, _ = loop.keys_for_seeds(0, 1)
     start = time.perf_counter()
     state = loop.init_seeds(trainer, env, keys)

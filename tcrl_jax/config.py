@@ -59,6 +59,32 @@ class DomainConfig:
             self.damping_scale, self.size_delta)
 
 
+# τ of Algorithm 1 per robot (D.2); robots the paper does not list get 0.7.
+DEFAULT_TAU = {"hopper": 0.8, "halfcheetah": 0.7, "ant": 0.7}
+
+
+@dataclasses.dataclass
+class RandomizationConfig:
+    """Algorithm 1's screening of sampled unauthorized domains (randomization.py)."""
+
+    # False: the first sampled candidates, unscreened (the paper's "w/o Env Filtering").
+    filter: bool = True
+    candidates_per_round: int = 32
+    max_rounds: int = 4
+    # A candidate converges when its evaluation return reaches τ·r_source; 0: the
+    # robot's default (DEFAULT_TAU).
+    tau: float = 0.0
+    # T_threshold = threshold_fraction x ppo.total_env_steps (the paper: 20 % of the
+    # training from scratch); it is also each screening fine-tune's budget.
+    threshold_fraction: float = 0.2
+    # Each candidate is evaluated every eval_every env steps: the resolution of its
+    # converge time (the paper's Tianshou epoch, 30,000 steps).
+    eval_every: int = 30_000
+
+    def resolved_tau(self, robot: str) -> float:
+        return self.tau or DEFAULT_TAU.get(robot, 0.7)
+
+
 @dataclasses.dataclass
 class MazeConfig:
     """env=maze (the paper's Section 5.2): layout names from `envs.maze.LAYOUTS`."""
@@ -118,6 +144,7 @@ class Config:
     domains: DomainConfig = dataclasses.field(default_factory=DomainConfig)
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     tcrl: TCRLConfig = dataclasses.field(default_factory=TCRLConfig)
+    randomization: RandomizationConfig = dataclasses.field(default_factory=RandomizationConfig)
     # env=maze only: DQN replaces PPO.
     dqn: DQNConfig = dataclasses.field(default_factory=DQNConfig)
     maze: MazeConfig = dataclasses.field(default_factory=MazeConfig)
@@ -249,6 +276,34 @@ class Config:
         if domains is not None and len(domains) != self.env.num_unauthorized_domains:
             raise ConfigError(f"domains.unauthorized lists {len(domains)} domains; "
                               f"env.num_unauthorized_domains={self.env.num_unauthorized_domains}")
+        if domains is None:
+            self._check_randomization()
+
+    def _check_randomization(self) -> None:
+        settings, wanted = self.randomization, self.env.num_unauthorized_domains
+        for key in ("candidates_per_round", "max_rounds"):
+            if getattr(settings, key) < 1:
+                raise ConfigError(f"randomization.{key}={getattr(settings, key)} must be >= 1")
+        if not 0 <= settings.tau <= 1:
+            raise ConfigError(f"randomization.tau={settings.tau} must be in (0, 1] (0: the "
+                              f"robot's default, {DEFAULT_TAU})")
+        if settings.eval_every < 0:
+            raise ConfigError(f"randomization.eval_every={settings.eval_every} must be >= 0")
+        threshold = settings.threshold_fraction * self.ppo.total_env_steps
+        if not settings.threshold_fraction > 0 or threshold < self.ppo.steps_per_collect:
+            raise ConfigError(
+                f"randomization.threshold_fraction={settings.threshold_fraction} gives "
+                f"T_threshold={threshold:,.0f} env steps; it must be > 0 and at least "
+                f"ppo.steps_per_collect={self.ppo.steps_per_collect}")
+        if not settings.filter and settings.candidates_per_round < wanted:
+            raise ConfigError(f"randomization.filter=false uses the first candidates: "
+                              f"randomization.candidates_per_round={settings.candidates_per_round}"
+                              f" must be >= env.num_unauthorized_domains={wanted}")
+        if settings.filter and self.seeds < 2:
+            raise ConfigError(
+                "algo=tcrl screens the unauthorized domains with fine-tunes of source policies "
+                f"drawn from P_model, the source stage's seeds: seeds={self.seeds}, at least 2 "
+                "needed (or randomization.filter=false, or domains.unauthorized=FILE)")
 
     def unauthorized_domains(self) -> list[domains_lib.Domain] | None:
         """The domains in `domains.unauthorized`, validated; None when they are to be sampled."""
@@ -316,7 +371,9 @@ PRESETS: dict[str, dict[str, Any]] = {
               "ppo.total_env_steps": 2048, "ppo.steps_per_collect": 256,
               "ppo.minibatch_size": 64, "ppo.epochs": 2, "steps_per_log": 1024,
               "eval_every": 1024, "checkpoint_every": 1024, "eval_episodes": 2,
-              "authorized_env_steps": 512, "authorized_dataset_size": 128},
+              "authorized_env_steps": 512, "authorized_dataset_size": 128,
+              "randomization.candidates_per_round": 4, "randomization.max_rounds": 2,
+              "randomization.threshold_fraction": 0.5, "randomization.eval_every": 256},
 }
 
 

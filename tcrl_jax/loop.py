@@ -22,6 +22,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from tcrl_jax import checkpoint, evaluation
 from tcrl_jax.logging import MetricsLogger, Progress, write_json
@@ -68,25 +69,50 @@ def map_seeds(fn, args: tuple, batching: str | None = None):
     raise ValueError(f"seed batching {batching!r}: allowed 'vmap' or 'map'")
 
 
+@struct.dataclass
+class PerSeed:
+    """An environment with a leading seed axis on every leaf: seed i trains in
+    `envs[i]` (screening fine-tunes, one domain per candidate)."""
+
+    envs: Any
+
+    @staticmethod
+    def split(env, envs_per_seed: int) -> "PerSeed":
+        """Seed i gets environments [i·n, (i+1)·n) of `env` (n = `envs_per_seed`)."""
+        num_seeds = env.num_envs // envs_per_seed
+        index = env.domain_index.reshape(num_seeds, envs_per_seed)
+        shared = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_seeds, *x.shape)),
+                              env.replace(domain_index=index[0]))
+        return PerSeed(shared.replace(domain_index=index))
+
+
+def _map_with_env(fn, env, args: tuple, batching: str | None):
+    """`fn(env, *args)` over the seed axis; a `PerSeed` env is mapped alongside."""
+    if isinstance(env, PerSeed):
+        return map_seeds(fn, (env.envs, *args), batching)
+    return map_seeds(lambda *a: fn(env, *a), args, batching)
+
+
 @functools.partial(jax.jit, static_argnums=(0, 3, 4))
 def train_chunk(trainer, env, state, num_collects: int, batching: str | None = None):
     """`num_collects` iterations of every seed: (state, metrics [seeds, num_collects])."""
-    return map_seeds(lambda s: trainer.steps(env, s, num_collects), (state,), batching)
+    return _map_with_env(lambda e, s: trainer.steps(e, s, num_collects), env, (state,),
+                         batching)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
 def evaluate_seeds(trainer, env, policy, key, batching: str | None = None):
     """`trainer.evaluate` for every seed's policy (a state's `policy()`, leading seed axis)."""
     keys = jax.random.split(key, jax.tree.leaves(policy)[0].shape[0])
-    return map_seeds(lambda p, k: trainer.evaluate(env, p, k), (policy, keys), batching)
+    return _map_with_env(trainer.evaluate, env, (policy, keys), batching)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
 def init_seeds(trainer, env, keys, policy=None, batching: str | None = None):
     """Fresh states for each key; `policy` (leading seed axis) sets the starting policy."""
     if policy is None:
-        return map_seeds(lambda k: trainer.init(env, k), (keys,), batching)
-    return map_seeds(lambda k, p: trainer.init(env, k, p), (keys, policy), batching)
+        return _map_with_env(trainer.init, env, (keys,), batching)
+    return _map_with_env(trainer.init, env, (keys, policy), batching)
 
 
 def _finite_mean(values: np.ndarray) -> float:

@@ -2,8 +2,9 @@
 
 Built so far: `source` (PPO on the source domain, `seeds` agents in one program);
 with algo=tcrl also `authorized` (source seed 0 fine-tuned on the authorized
-domain: π_auth, then D_auth collected by it) and `tcrl` (Algorithm 2 from a fresh
-initialization, against the unauthorized domains). A run folder holds `config.json` (the resolved configuration, written
+domain: π_auth, then D_auth collected by it), `randomization` (Algorithm 1's
+screening, randomization.py; skipped when domains.unauthorized names a file) and
+`tcrl` (Algorithm 2 from a fresh initialization, against the unauthorized domains). A run folder holds `config.json` (the resolved configuration, written
 atomically once it is validated) and one folder per stage with `metrics.csv`,
 `tensorboard/`, `checkpoints/` and, once finished, `summary.json`.
 `resume=<run folder>` re-enters the folder: finished stages are skipped, an
@@ -20,7 +21,7 @@ import time
 import jax
 import numpy as np
 
-from tcrl_jax import checkpoint, loop
+from tcrl_jax import checkpoint, loop, randomization
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO, PPOConfig
 from tcrl_jax.envs import batched
@@ -119,21 +120,16 @@ UNAUTHORIZED_DOMAINS = "unauthorized_domains.json"
 
 
 def unauthorized_domains(config: config_lib.Config, stage_dir: pathlib.Path) -> list:
-    """The configured unauthorized domains, or `env.num_unauthorized_domains` sampled
-    from the randomization around the source (key: seed + 3); saved in the stage
-    folder, which a resume reads back."""
+    """The configured unauthorized domains, or the first `env.num_unauthorized_domains`
+    accepted by the randomization stage; saved in the stage folder, which a resume
+    reads back."""
     saved = stage_dir / UNAUTHORIZED_DOMAINS
     if saved.exists():
         return [domains_lib.Domain.from_json(d) for d in json.loads(saved.read_text())]
     found = config.unauthorized_domains()
     if found is None:
-        source = config.source_domain()
-        params = domains_lib.sample(jax.random.key(config.seed + 3), config.env.name,
-                                    domains_lib.to_params(source),
-                                    config.domains.randomization(),
-                                    config.env.num_unauthorized_domains)
-        found = [domains_lib.from_params(config.env.name, jax.tree.map(lambda x: x[i], params))
-                 for i in range(config.env.num_unauthorized_domains)]
+        found = randomization.accepted_domains(stage_dir.parent, config.env.name,
+                                               config.env.num_unauthorized_domains)
     stage_dir.mkdir(parents=True, exist_ok=True)
     write_json(saved, [d.to_json() for d in found])
     return found
@@ -171,5 +167,8 @@ def stages_for(config: config_lib.Config) -> list[tuple[str, callable]]:
     """The stages `algo` runs, in order."""
     stages = [("source", run_source_stage)]
     if config.algo == "tcrl":
-        stages += [("authorized", run_authorized_stage), ("tcrl", run_tcrl_stage)]
+        stages.append(("authorized", run_authorized_stage))
+        if config.unauthorized_domains() is None:
+            stages.append(("randomization", randomization.run_randomization_stage))
+        stages.append(("tcrl", run_tcrl_stage))
     return stages

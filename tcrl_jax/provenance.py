@@ -12,14 +12,16 @@ import sys
 def provenance() -> dict:
     import jax
 
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                    capture_output=True, text=True).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        # The GPU machine gets the working tree without .git: pass TCRL_COMMIT there.
-        commit, dirty = os.environ.get("TCRL_COMMIT", "unknown"), False
+    # TCRL_COMMIT wins: the GPU machine's copy of the tree may carry a stale .git.
+    commit, dirty = os.environ.get("TCRL_COMMIT"), False
+    if commit is None:
+        try:
+            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                    text=True, check=True).stdout.strip()
+            dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                        capture_output=True, text=True).stdout.strip())
+        except (OSError, subprocess.CalledProcessError):
+            commit = "unknown"
     versions = {}
     for module in ("jax", "jaxlib", "mujoco", "brax", "flax", "optax"):
         try:
