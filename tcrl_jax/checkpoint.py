@@ -4,8 +4,9 @@ A stage folder's `checkpoints/` holds `meta.json` (robot, network shape, number 
 seeds: what a loader checks before building anything) and orbax step folders, each
 with two items: `state` (every leaf of the training state: parameters, optimizer
 state, normalizer statistics, environment state, step counters, PRNG key) and
-`policy` (actor and critic parameters with the observation statistics, enough to
-evaluate or fine-tune without the environment). Orbax writes a step to a temporary
+`policy` (the state's `policy()`: PPO's actor and critic parameters with the
+observation statistics, DQN's Q-network parameters; enough to evaluate or fine-tune
+without the environment). Orbax writes a step to a temporary
 folder and renames it when complete, so a kill mid-save leaves the previous step.
 """
 
@@ -162,9 +163,9 @@ def find_checkpoints(path: str | pathlib.Path) -> pathlib.Path:
 
 def load_policy(path: str | pathlib.Path, policy_template: dict,
                 expected: CheckpointMeta | None = None, step: int | None = None) -> dict:
-    """`{"params", "obs_stats"}` with a leading seed axis, from the latest (or given)
-    step under `path`. `policy_template` is one seed's structure (see
-    `PPO.policy_template`); `expected`, when given, is checked against the
+    """The saved `policy()` (PPO: `{"params", "obs_stats"}`; DQN: `{"params"}`) with a
+    leading seed axis, from the latest (or given) step under `path`. `policy_template`
+    is one seed's structure (the trainer's `policy_template()`); `expected`, when given, is checked against the
     checkpoint's metadata before anything is read."""
     directory = find_checkpoints(path)
     meta = read_meta(directory)

@@ -50,7 +50,8 @@ class DomainConfig:
     damping_scale: float = 1.3
     size_delta: float = 0.02
     # algo=tcrl: a JSON file with a list of unauthorized domains (Domain.to_json
-    # objects); "" samples env.num_unauthorized_domains from the randomization above.
+    # objects) or a randomization artifact (its first accepted ones); "": the
+    # randomization stage screens domains sampled from the ranges above.
     unauthorized: str = ""
 
     def randomization(self) -> domains_lib.Randomization:
@@ -111,7 +112,8 @@ ENVIRONMENTS = (*registry.ROBOTS, MAZE)
 class Config:
     preset: str = "paper"
     # ppo: train PPO on the source domain. tcrl: PPO on the source domain, its
-    # fine-tune on the authorized domain (π_auth, D_auth), then TCRL training.
+    # fine-tune on the authorized domain (π_auth, D_auth), the randomization screening
+    # (Algorithm 1), then TCRL training.
     algo: str = "ppo"
     seed: int = 0
     # Independent agents trained in one compiled program (vmap over seeds).
@@ -218,6 +220,9 @@ class Config:
             if getattr(getattr(self, section) if section else self, name):
                 raise ConfigError(f"{key} is for the MuJoCo robots; env=maze does not take it")
         layouts = self.maze_layouts()
+        targets = self.maze.transfer_targets
+        if len(set(targets)) != len(targets):
+            raise ConfigError(f"maze.transfer_targets={','.join(targets)} names a layout twice")
         try:
             maze.make_maze_env(layouts)
         except maze.LayoutError as error:
@@ -285,8 +290,8 @@ class Config:
             if getattr(settings, key) < 1:
                 raise ConfigError(f"randomization.{key}={getattr(settings, key)} must be >= 1")
         if not 0 <= settings.tau <= 1:
-            raise ConfigError(f"randomization.tau={settings.tau} must be in (0, 1] (0: the "
-                              f"robot's default, {DEFAULT_TAU})")
+            raise ConfigError(f"randomization.tau={settings.tau} must be in (0, 1], or 0 for "
+                              f"the robot's default ({DEFAULT_TAU})")
         if settings.eval_every < 0:
             raise ConfigError(f"randomization.eval_every={settings.eval_every} must be >= 0")
         threshold = settings.threshold_fraction * self.ppo.total_env_steps
@@ -313,7 +318,8 @@ class Config:
         import pathlib
 
         raw = json.loads(pathlib.Path(self.domains.unauthorized).read_text())
-        raw = raw["accepted"] if isinstance(raw, dict) else raw
+        if isinstance(raw, dict):  # a randomization artifact: its first accepted domains
+            raw = raw["accepted"][: self.env.num_unauthorized_domains]
         found = [domains_lib.Domain.from_json(item.get("domain", item)) for item in raw]
         for domain in found:
             if domain.robot != self.env.name:

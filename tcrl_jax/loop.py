@@ -209,7 +209,8 @@ def _evaluations(rows: list[dict]) -> list[dict]:
     """The evaluation history in metrics rows (one row per seed, in seed order)."""
     by_step: dict[int, list[dict]] = {}
     for row in rows:
-        if math.isfinite(row[evaluation.EVAL_KEYS[0]]):
+        # The length is finite whenever a row was evaluated, even if its return is NaN.
+        if math.isfinite(row["eval_length_deterministic"]):
             by_step.setdefault(row["env_steps"], []).append(row)
     return [{"env_steps": step, **{k: [r[k] for r in seed_rows] for k in evaluation.EVAL_KEYS}}
             for step, seed_rows in by_step.items()]

@@ -13,7 +13,7 @@ def provenance() -> dict:
     import jax
 
     # TCRL_COMMIT wins: the GPU machine's copy of the tree may carry a stale .git.
-    commit, dirty = os.environ.get("TCRL_COMMIT"), False
+    commit, dirty = os.environ.get("TCRL_COMMIT") or None, False
     if commit is None:
         try:
             commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,

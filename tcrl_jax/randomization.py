@@ -76,8 +76,10 @@ def sample_candidates(config: config_lib.Config, round_index: int) -> list[domai
 
 
 def threshold_steps(config: config_lib.Config) -> int:
-    """T_threshold: `threshold_fraction` of the source stage's env steps from scratch."""
-    return int(config.randomization.threshold_fraction * config.ppo.total_env_steps)
+    """T_threshold: `threshold_fraction` of the source stage's env steps from scratch,
+    rounded down to whole collects (it is also the screening fine-tune's budget)."""
+    spc = config.ppo.steps_per_collect
+    return int(config.randomization.threshold_fraction * config.ppo.total_env_steps) // spc * spc
 
 
 def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, policies: dict,
@@ -91,13 +93,16 @@ def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, polici
     ppo_config = dataclasses.replace(config.ppo, total_env_steps=budget)
     ppo = PPO(ppo_config, env.observation_size, env.action_size, per_candidate)
     spc = ppo_config.steps_per_collect
-    schedule = loop.Schedule(-(-budget // spc), max(1, config.steps_per_log // spc), spc,
+    # Host syncs no further apart than the evaluations, which set the converge-time
+    # resolution.
+    every = min(config.steps_per_log, config.randomization.eval_every or config.steps_per_log)
+    schedule = loop.Schedule(budget // spc, max(1, every // spc), spc,
                              config.randomization.eval_every, config.checkpoint_every)
-    keys = jax.random.split(key, len(candidates))
+    train_key, eval_key = jax.random.split(key)
     return loop.run_stage(stage_dir, stage_dir.name, ppo, loop.PerSeed.split(env, per_candidate),
                           loop.PerSeed.split(eval_env, 2 * config.eval_episodes), schedule,
-                          config.checkpoint_meta("ppo", len(candidates)), keys,
-                          jax.random.fold_in(key, 1), policies)
+                          config.checkpoint_meta("ppo", len(candidates)),
+                          jax.random.split(train_key, len(candidates)), eval_key, policies)
 
 
 def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
@@ -110,6 +115,11 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
     wanted = config.env.num_unauthorized_domains
     stage_dir = run_dir / "randomization"
     stage_dir.mkdir(parents=True, exist_ok=True)
+    if (stage_dir / ARTIFACT).exists():
+        finished = json.loads((stage_dir / ARTIFACT).read_text())
+        if finished["complete"]:
+            print(f"[randomization] finished earlier: {stage_dir / ARTIFACT}")
+            return finished
     tau = settings.resolved_tau(config.env.name)
     threshold = threshold_steps(config)
     artifact = {"robot": config.env.name, "settings": dataclasses.asdict(settings),
@@ -132,11 +142,13 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
         curves = []
         for round_index in range(settings.max_rounds):
             candidates = sample_candidates(config, round_index)
+            round_dir = stage_dir / f"round{round_index}"
+            _record_candidates(round_dir, candidates)
             key = jax.random.fold_in(jax.random.key(config.seed + 6), round_index)
-            picks = np.asarray(jax.random.randint(key, (len(candidates),), 0, config.seeds))
+            picks = np.asarray(jax.random.randint(jax.random.fold_in(key, 0),
+                                                  (len(candidates),), 0, config.seeds))
             policies = jax.tree.map(lambda x: x[picks], pool)
-            summary = sweep(config, stage_dir / f"round{round_index}", candidates, policies,
-                            jax.random.fold_in(key, 1))
+            summary = sweep(config, round_dir, candidates, policies, jax.random.fold_in(key, 1))
             steps = [e["env_steps"] for e in summary["evaluations"]]
             for i, domain in enumerate(candidates):
                 returns = [e["eval_return_deterministic"][i] for e in summary["evaluations"]]
@@ -161,6 +173,23 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
             "domains.size_delta: closer domains transfer faster), lower randomization.tau, "
             "or raise randomization.threshold_fraction")
     return artifact
+
+
+CANDIDATES = "candidates.json"
+
+
+def _record_candidates(round_dir: pathlib.Path, candidates) -> None:
+    """Write the round's candidates, or check them against those a resumed round
+    trained on."""
+    path = round_dir / CANDIDATES
+    listed = [d.to_json() for d in candidates]
+    if path.exists():
+        if json.loads(path.read_text()) != listed:
+            raise ScreeningError(f"{path}: the candidates sampled now differ from those this "
+                                 "round trained on (another seed or randomization setting?)")
+        return
+    round_dir.mkdir(parents=True, exist_ok=True)
+    write_json(path, listed)
 
 
 def _sizes(config: config_lib.Config) -> tuple[int, int]:

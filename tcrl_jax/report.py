@@ -73,7 +73,8 @@ def _greedy_on_layouts(config: config_lib.Config, run_dir: pathlib.Path, layouts
     from tcrl_jax.envs import maze
 
     envs = {name: maze.make_maze_env([name]) for name in dict.fromkeys(layouts)}
-    agent = DQN(config.dqn, next(iter(envs.values())).observation_size, 4, 1)
+    first = next(iter(envs.values()))
+    agent = DQN(config.dqn, first.observation_size, first.action_size, 1)
 
     @jax.jit
     def greedy_return(params, key):

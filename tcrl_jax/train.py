@@ -3,11 +3,10 @@
 It maps `key=value` overrides onto the typed configuration (tcrl_jax.config),
 validates them before anything is built, and prints the resolved configuration.
 Then it runs the stages of `algo` (pipeline.stages_for): `ppo` trains PPO on the
-source domain; `tcrl` adds the authorized fine-tune and TCRL training. `env=maze`
-runs the DQN pipeline of the paper's Section 5.2 (maze_pipeline.stages_for), with its
-transfer evaluation and report. The
-environment randomization screening, transfer evaluation and report attach here as
-they are built.
+source domain; `tcrl` adds the authorized fine-tune, the environment randomization
+screening and TCRL training. `env=maze` runs the DQN pipeline of the paper's Section
+5.2 (maze_pipeline.stages_for), with its transfer evaluation and report. The MuJoCo
+transfer evaluation and report attach here as they are built.
 """
 
 from __future__ import annotations

@@ -61,7 +61,7 @@ def test_the_sweep_equals_sequential_fine_tunes_with_the_same_keys(screened):
                                    ppo.policy_template())
     pool = checkpoint.load_policy(run_dir / "source", ppo.policy_template())
     key = jax.random.fold_in(jax.random.key(config.seed + 6), 0)
-    keys = jax.random.split(jax.random.fold_in(key, 1), 2)
+    keys = jax.random.split(jax.random.split(jax.random.fold_in(key, 1))[0], 2)
     for i, (domain, entry) in enumerate(zip(candidates, entries)):
         env = batched.make_env([domain], n, config.env.episode_length)
         start = jax.tree.map(lambda x: x[entry["policy_seed"]][None], pool)

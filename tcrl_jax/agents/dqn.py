@@ -45,6 +45,9 @@ class DQNConfig:
         for key in ("total_env_steps", "buffer_size", "batch_size", "target_update_every"):
             if getattr(self, key) < 1:
                 raise ValueError(f"dqn.{key}={getattr(self, key)} must be >= 1")
+        if not self.learning_rate > 0 or self.learning_starts < 0:
+            raise ValueError(f"dqn.learning_rate={self.learning_rate} must be > 0 and "
+                             f"dqn.learning_starts={self.learning_starts} >= 0")
         if not 0 <= self.gamma <= 1:
             raise ValueError(f"dqn.gamma={self.gamma} must be in [0, 1]")
         for key in ("epsilon_start", "epsilon_end", "epsilon_fraction"):
@@ -217,11 +220,15 @@ class DQN:
         refresh = learning & (num_updates % config.target_update_every == 0)
         target = jax.tree.map(lambda p, t: jnp.where(refresh, p, t), params,
                               state.target_params)
-        metrics.update(episode_metrics(tr.done, tr.episode_return, tr.episode_length))
+        metrics.update(self.episode_metrics(tr))
         metrics.update(epsilon=self.epsilon(state.env_steps), env_steps=env_steps)
         return state.replace(params=params, target_params=target, opt_state=opt_state,
                              env_state=env_state, key=key, env_steps=env_steps,
                              updates=num_updates, collects=state.collects + 1), metrics
+
+    def episode_metrics(self, tr) -> dict[str, jax.Array]:
+        """Number, mean return and mean length of the episodes that ended in `tr`."""
+        return episode_metrics(tr.done, tr.episode_return, tr.episode_length)
 
     def _add(self, state: DQNState, tr, action) -> DQNState:
         """Store the transitions (TCRL-DQN splits them by domain group)."""

@@ -101,7 +101,8 @@ def check_pairing(num_source_envs: int, num_unauthorized_envs: int) -> None:
 
 class PairedTraining:
     """What the PPO and DQN versions of TCRL share on top of their base learner: the
-    compile key and the reverse-term weight. Mixed in before the learner class."""
+    compile key, the reverse-term weight and the episode metrics split by domain group.
+    Mixed in before the learner class."""
 
     def _key(self):
         return (super()._key(), dataclasses.astuple(self.tcrl), self.num_source_envs,
@@ -110,6 +111,16 @@ class PairedTraining:
     @property
     def reverse_weight(self) -> float:
         return self.tcrl.reverse_weight(self.config.learning_rate)
+
+    def episode_metrics(self, tr) -> dict[str, jax.Array]:
+        """Source-group episodes under the plain names, unauthorized ones prefixed
+        (environments are the last axis of `tr`)."""
+        n = self.num_source_envs
+        source = episode_metrics(tr.done[..., :n], tr.episode_return[..., :n],
+                                 tr.episode_length[..., :n])
+        unauthorized = episode_metrics(tr.done[..., n:], tr.episode_return[..., n:],
+                                       tr.episode_length[..., n:])
+        return {**source, **{f"unauthorized_{k}": v for k, v in unauthorized.items()}}
 
 
 class TCRL(PairedTraining, PPO):
@@ -148,14 +159,6 @@ class TCRL(PairedTraining, PPO):
         n = self.num_source_envs
         source, unauthorized = x[:, :n], x[:, n:]
         return (source.reshape((-1, *x.shape[2:])), unauthorized.reshape((-1, *x.shape[2:])))
-
-    def episode_metrics(self, tr) -> dict[str, jax.Array]:
-        n = self.num_source_envs
-        source = episode_metrics(tr.done[:, :n], tr.episode_return[:, :n],
-                                 tr.episode_length[:, :n])
-        unauthorized = episode_metrics(tr.done[:, n:], tr.episode_return[:, n:],
-                                       tr.episode_length[:, n:])
-        return {**source, **{f"unauthorized_{k}": v for k, v in unauthorized.items()}}
 
     def shape_rewards(self, state: TCRLState, batch: dict) -> dict:
         """Eq. 5's bonus β·L_MMD·(−log π(a|s)) on every reward, when switched on."""
