@@ -244,9 +244,10 @@ def test_tcrl_dqn_loss_is_the_sum_of_its_terms_and_its_step_runs_on_mixed_mazes(
     assert np.isfinite(np.asarray(metrics["td_loss"])).all()
     batch = agent._sample(state, jax.random.key(1))
     loss, m = agent.loss(state.params, state.target_params, batch)
-    src, z_s = td_loss(agent.q_network, state.params, state.target_params, batch["source"], 0.99)
+    src, z_s = td_loss(agent.q_network, state.params, state.target_params, batch["source"],
+                       config.gamma)
     unauth, z_u = td_loss(agent.q_network, state.params, state.target_params,
-                          batch["unauthorized"], 0.99)
+                          batch["unauthorized"], config.gamma)
     l_mmd = min(1.0, 0.1 * mmd_numpy(np.asarray(z_s), np.asarray(z_u)))
     q_auth = agent.q_network.apply(state.params, batch["authorized"]["obs"])[0]
     kl = float(terms.categorical_kl(q_auth, batch["authorized"]["logits"]).mean())
