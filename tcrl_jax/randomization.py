@@ -99,7 +99,8 @@ def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, polici
     schedule = loop.Schedule(budget // spc, max(1, every // spc), spc,
                              config.randomization.eval_every, config.checkpoint_every)
     train_key, eval_key = jax.random.split(key)
-    return loop.run_stage(stage_dir, stage_dir.name, ppo, loop.PerSeed.split(env, per_candidate),
+    return loop.run_stage(stage_dir, f"randomization/{stage_dir.name}", ppo,
+                          loop.PerSeed.split(env, per_candidate),
                           loop.PerSeed.split(eval_env, 2 * config.eval_episodes), schedule,
                           config.checkpoint_meta("ppo", len(candidates)),
                           jax.random.split(train_key, len(candidates)), eval_key, policies)
