@@ -52,8 +52,7 @@ def _dqn(config: config_lib.Config, env: maze.MazeEnv, total_env_steps: int) -> 
 
 
 def _policies(config: config_lib.Config, stage_dir: pathlib.Path, agent: DQN) -> dict:
-    return checkpoint.load_policy(stage_dir, agent.policy_template(),
-                                  config.checkpoint_meta("tcrl"))
+    return checkpoint.load_policy(stage_dir, agent.policy_template(), config.checkpoint_meta())
 
 
 def run_source_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
@@ -125,18 +124,18 @@ def transfer_starts(config: config_lib.Config, run_dir: pathlib.Path, agent: DQN
 
 def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """Fine-tune every start on every `maze.transfer_targets` layout."""
-    summaries = {}
+    summaries, starts = {}, None
     for index, target in enumerate(config.maze.transfer_targets):
         env = maze.make_maze_env([target], config.env.num_source_envs)
         agent = _dqn(config, env, config.maze.finetune_env_steps)
+        starts = transfer_starts(config, run_dir, agent) if starts is None else starts
         num_agents = len(STARTS) * config.seeds
         keys, eval_key = loop.keys_for_seeds(config.seed + 10 + index, num_agents)
         summaries[target] = loop.run_stage(
             run_dir / "transfer" / target, f"transfer/{target}", agent, env,
             _eval_env(config, target),
             _schedule(config, config.maze.finetune_env_steps, env.num_envs),
-            config.checkpoint_meta("dqn", num_agents), keys, eval_key,
-            transfer_starts(config, run_dir, agent))
+            config.checkpoint_meta("dqn", num_agents), keys, eval_key, starts)
     return {"env_steps": config.maze.finetune_env_steps, "num_seeds": config.seeds,
             "targets": summaries}
 

@@ -25,7 +25,7 @@ from typing import Any, Sequence
 import jax
 import numpy as np
 
-from tcrl_jax import loop
+from tcrl_jax import checkpoint, loop
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
 from tcrl_jax.envs import batched
@@ -110,8 +110,6 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
     """Rounds of sampling and screening until `env.num_unauthorized_domains` domains are
     accepted; writes and returns the artifact. With `randomization.filter=false` the
     first sampled candidates are used unscreened (the paper's "w/o Env Filtering")."""
-    from tcrl_jax import checkpoint
-
     settings = config.randomization
     wanted = config.env.num_unauthorized_domains
     stage_dir = run_dir / "randomization"

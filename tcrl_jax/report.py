@@ -16,7 +16,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from tcrl_jax import checkpoint, loop
+from tcrl_jax import checkpoint, evaluation, loop
 from tcrl_jax import config as config_lib
 from tcrl_jax.logging import read_metrics, write_json
 
@@ -81,8 +81,7 @@ def _greedy_on_layouts(config: config_lib.Config, run_dir: pathlib.Path, layouts
         returns = {}
         for name, env in envs.items():
             _, tr = env.rollout(env.reset(), key, agent.greedy(params), env.episode_length)
-            done = tr.done[:, 0]
-            returns[name] = tr.episode_return[jax.numpy.argmax(done), 0]
+            returns[name] = evaluation.first_episode(tr)[0][0]
         return returns
 
     out = {}

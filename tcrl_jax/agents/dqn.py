@@ -20,6 +20,7 @@ from flax import struct
 from tcrl_jax import evaluation
 from tcrl_jax.agents.networks import FeatureNet, _dense
 from tcrl_jax.agents.ppo import episode_metrics
+from tcrl_jax.agents.trainer import Trainer
 
 
 @dataclasses.dataclass
@@ -126,7 +127,7 @@ def td_loss(q_network, params, target_params, batch: dict, gamma: float):
     return jnp.mean((q_taken - jax.lax.stop_gradient(target)) ** 2), z
 
 
-class DQN:
+class DQN(Trainer):
     def __init__(self, config: DQNConfig, observation_size: int, num_actions: int,
                  num_envs: int):
         config.validate()
@@ -143,18 +144,9 @@ class DQN:
         return (dataclasses.astuple(self.config), self.observation_size, self.num_actions,
                 self.num_envs)
 
-    def __eq__(self, other) -> bool:
-        return type(other) is type(self) and other._key() == self._key()
-
-    def __hash__(self) -> int:
-        return hash(self._key())
-
     def init_policy(self, key: jax.Array) -> dict:
         """Fresh `{"params"}` of the Q-network."""
         return {"params": self.q_network.init(key, jnp.zeros((1, self.observation_size)))}
-
-    def policy_template(self) -> dict:
-        return jax.eval_shape(self.init_policy, jax.random.key(0))
 
     def init(self, env, key: jax.Array, policy: dict | None = None) -> DQNState:
         """A fresh state (empty replay, ε at its start); `policy` (from `init_policy`

@@ -18,6 +18,7 @@ from flax import struct
 from tcrl_jax.agents import networks
 from tcrl_jax import evaluation
 from tcrl_jax.agents.normalize import RewardScaler, RunningStats
+from tcrl_jax.agents.trainer import Trainer
 
 
 @dataclasses.dataclass
@@ -123,7 +124,7 @@ def clipped_surrogate(log_prob, old_log_prob, advantage, clip_eps: float):
     return jnp.minimum(ratio * advantage, clipped * advantage).mean(), ratio
 
 
-class PPO:
+class PPO(Trainer):
     """PPO for one environment layout: networks, optimizer and the pure step."""
 
     def __init__(self, config: PPOConfig, observation_size: int, action_size: int,
@@ -150,13 +151,6 @@ class PPO:
         return (dataclasses.astuple(self.config), self.observation_size, self.action_size,
                 self.num_envs)
 
-    # PPO objects are static arguments of jitted functions: equal settings, one compile.
-    def __eq__(self, other) -> bool:
-        return type(other) is type(self) and other._key() == self._key()
-
-    def __hash__(self) -> int:
-        return hash(self._key())
-
     def init_policy(self, key: jax.Array) -> dict:
         """Fresh `{"params": {"actor", "critic"}, "obs_stats"}`."""
         actor_key, critic_key = jax.random.split(key)
@@ -164,10 +158,6 @@ class PPO:
         return {"params": {"actor": self.actor.init(actor_key, dummy),
                            "critic": self.critic.init(critic_key, dummy)},
                 "obs_stats": RunningStats.create((self.observation_size,))}
-
-    def policy_template(self) -> dict:
-        """The shapes of `init_policy`'s result, without computing it."""
-        return jax.eval_shape(self.init_policy, jax.random.key(0))
 
     def init(self, env, key: jax.Array, policy: dict | None = None) -> PPOState:
         """A fresh training state; `policy` (from `init_policy` or a checkpoint) sets the
