@@ -99,6 +99,14 @@ def fast_config(num_envs: int) -> PPOConfig:
                      minibatch_size=steps // 8, epochs=4)
 
 
+def tcrl_fast_config(num_envs: int) -> PPOConfig:
+    """`fast_config`'s envs, steps and gradient steps for TCRL: half the collect per
+    group, so each group's minibatch is half of PPO's and a step sees as many samples."""
+    steps = num_envs * 16
+    return PPOConfig(total_env_steps=steps * 1000, steps_per_collect=steps,
+                     minibatch_size=steps // 16, epochs=4)
+
+
 def time_brax(robot: str, num_envs: int) -> dict:
     from brax.training.agents.ppo import train as brax_ppo
 
@@ -161,11 +169,7 @@ def main() -> None:
             result["parts"].setdefault("ours", []).append(ours)
             report("ours", ours)
         if "tcrl" in parts:
-            # Same envs and minibatch count per group as `ours`: 16 steps per env.
-            steps = num_envs * 16
-            tcrl = time_tcrl(args.env, num_envs, PPOConfig(
-                total_env_steps=steps * 1000, steps_per_collect=steps,
-                minibatch_size=steps // 16, epochs=4), 2, args.calls)
+            tcrl = time_tcrl(args.env, num_envs, tcrl_fast_config(num_envs), 2, args.calls)
             result["parts"].setdefault("tcrl", []).append(tcrl)
             report("tcrl", tcrl)
         if "brax" in parts:

@@ -142,6 +142,19 @@ def test_tcrl_loss_is_the_sum_of_its_terms_and_each_switch_removes_exactly_one()
     np.testing.assert_allclose(float(loss), expected() - 2e-3 * t["kl"], rtol=1e-4, atol=1e-6)
 
 
+def test_mmd_samples_computes_the_mmd_on_the_first_rows_of_each_group():
+    mb = tiny_minibatch()
+    params = tiny_params(tiny_tcrl())
+    t = separately_computed_terms(tiny_tcrl(), params, mb)
+    _, metrics = tiny_tcrl(mmd_samples=3).loss(params, mb)
+    np.testing.assert_allclose(metrics["mmd"], mmd_numpy(t["z_source"][:3],
+                                                         t["z_unauthorized"][:3]), rtol=1e-4)
+    _, everything = tiny_tcrl(mmd_samples=0).loss(params, mb)
+    np.testing.assert_allclose(everything["mmd"],
+                               mmd_numpy(t["z_source"], t["z_unauthorized"]), rtol=1e-4)
+    assert abs(float(metrics["mmd"]) - float(everything["mmd"])) > 1e-4
+
+
 def test_the_reverse_term_lowers_the_probability_of_good_unauthorized_actions():
     tcrl = tiny_tcrl(mmd_bonus=0.0, use_kl=False, eta_is_learning_rate=False, eta=1.0)
     params = tiny_params(tcrl)
@@ -178,6 +191,7 @@ def test_the_reverse_term_lowers_the_probability_of_good_unauthorized_actions():
     ({"lam": -1.0}, "tcrl.lam=-1.0 must be >= 0"),
     ({"eta": -3e-5}, "tcrl.eta=-3e-05 must be > 0"),
     ({"kl_sign": "plus"}, "tcrl.kl_sign='plus'; allowed"),
+    ({"mmd_samples": -1}, "tcrl.mmd_samples=-1 must be >= 0"),
 ])
 def test_bad_tcrl_values_are_refused(changes, message):
     with pytest.raises(ValueError, match=message):

@@ -40,6 +40,10 @@ class TCRLConfig:
     kl_sign: str = "minimize"
     num_kernels: int = 5  # 1: single Gaussian kernel
     kernel_mul: float = 2.0
+    # The MMD's cost grows with the square of its batch: it uses the first
+    # `mmd_samples` transitions of each group's (shuffled) minibatch, a uniform
+    # subsample; 0 uses them all. The paper's minibatch (64) is far below it.
+    mmd_samples: int = 1024
     # Gradient through L_MMD in the product η·L_MMD·J_unauth (the literal Eq. 2), or
     # L_MMD as a weight only.
     mmd_weight_gradient: bool = False
@@ -66,6 +70,8 @@ class TCRLConfig:
             raise ValueError(f"tcrl.lam={self.lam} must be >= 0")
         if self.mmd_bonus < 0:
             raise ValueError(f"tcrl.mmd_bonus={self.mmd_bonus} must be >= 0")
+        if self.mmd_samples < 0:
+            raise ValueError(f"tcrl.mmd_samples={self.mmd_samples} must be >= 0 (0: all)")
         if self.num_kernels < 1:
             raise ValueError(f"tcrl.num_kernels={self.num_kernels} must be >= 1")
         if self.kl_sign not in KL_SIGNS:
@@ -168,8 +174,8 @@ class TCRL(PairedTraining, PPO):
         n, size = self.num_source_envs, self.config.minibatch_size
         z_source = z[:, :n].reshape((-1, z.shape[-1]))[:size]
         z_unauthorized = z[:, n:].reshape((-1, z.shape[-1]))[:size]
-        l_mmd = terms.mmd_loss(terms.mmd(z_source, z_unauthorized, self.tcrl.num_kernels,
-                                         self.tcrl.kernel_mul), self.tcrl.alpha, self.tcrl.beta)
+        l_mmd = terms.mmd_loss(self._mmd(z_source, z_unauthorized), self.tcrl.alpha,
+                               self.tcrl.beta)
         bonus = self.tcrl.beta * l_mmd * -batch["log_prob"]
         return {**batch, "reward": batch["reward"] + bonus}
 
@@ -191,38 +197,51 @@ class TCRL(PairedTraining, PPO):
                                 "mean": auth.mean[index], "log_std": auth.log_std[index]}
         return groups
 
+    def _mmd(self, z_source: jax.Array, z_unauthorized: jax.Array) -> jax.Array:
+        """MMD on at most `mmd_samples` rows of each group (they arrive shuffled)."""
+        samples = self.tcrl.mmd_samples or z_source.shape[0]
+        return terms.mmd(z_source[:samples], z_unauthorized[:samples], self.tcrl.num_kernels,
+                         self.tcrl.kernel_mul)
+
     def loss(self, params, minibatch: dict):
         """−J_TCRL + vf_coef·(value loss on both groups) − ent_coef·entropy."""
         config, tcrl = self.config, self.tcrl
+        source, unauthorized, auth = (minibatch[k] for k in
+                                      ("source", "unauthorized", "authorized"))
+        size = source["obs"].shape[0]
+        # One actor pass over the three batches and one critic pass over the two
+        # groups: at the paper's minibatch of 64 the step is launch-bound, so fewer,
+        # larger matmuls are what makes it cheap.
+        mean, log_std, z = self.actor.apply(
+            params["actor"], jnp.concatenate([source["obs"], unauthorized["obs"], auth["obs"]]))
+        values = self.critic.apply(params["critic"],
+                                   jnp.concatenate([source["obs"], unauthorized["obs"]]))
         parts = {}
-        for name in ("source", "unauthorized"):
-            mb = minibatch[name]
-            mean, log_std, z = self.actor.apply(params["actor"], mb["obs"])
-            log_prob = networks.gaussian_log_prob(mean, log_std, mb["action"])
+        for name, mb, rows in (("source", source, slice(0, size)),
+                               ("unauthorized", unauthorized, slice(size, 2 * size))):
+            log_prob = networks.gaussian_log_prob(mean[rows], log_std[rows], mb["action"])
             objective, ratio = clipped_surrogate(log_prob, mb["log_prob"], mb["advantage"],
                                                  config.clip_eps)
-            value = self.critic.apply(params["critic"], mb["obs"])
-            parts[name] = {"objective": objective, "ratio": ratio, "z": z, "log_std": log_std,
-                           "value_loss": jnp.mean((mb["return"] - value) ** 2),
+            parts[name] = {"objective": objective, "ratio": ratio,
+                           "value_loss": jnp.mean((mb["return"] - values[rows]) ** 2),
                            "approx_kl": jnp.mean(mb["log_prob"] - log_prob)}
-        source, unauthorized = parts["source"], parts["unauthorized"]
-        mmd_value = terms.mmd(source["z"], unauthorized["z"], tcrl.num_kernels, tcrl.kernel_mul)
+        mmd_value = self._mmd(z[:size], z[size:2 * size])
         l_mmd = terms.mmd_loss(mmd_value, tcrl.alpha, tcrl.beta)
-        auth = minibatch["authorized"]
-        mean, log_std, _ = self.actor.apply(params["actor"], auth["obs"])
-        kl = terms.gaussian_kl(mean, log_std, auth["mean"], auth["log_std"]).mean()
+        kl = terms.gaussian_kl(mean[2 * size:], log_std[2 * size:], auth["mean"],
+                               auth["log_std"]).mean()
         objective, term_values = terms.tcrl_objective(
-            source["objective"],
-            unauthorized["objective"] if tcrl.use_reverse else jnp.zeros(()),
+            parts["source"]["objective"],
+            parts["unauthorized"]["objective"] if tcrl.use_reverse else jnp.zeros(()),
             l_mmd if tcrl.use_mmd else jnp.ones(()),
             kl if tcrl.use_kl else jnp.zeros(()),
             self.reverse_weight, tcrl.lam, tcrl.mmd_weight_gradient,
             tcrl.mmd_bonus if tcrl.use_mmd else 0.0, KL_SIGNS[tcrl.kl_sign])
-        value_loss = 0.5 * (source["value_loss"] + unauthorized["value_loss"])
-        entropy = networks.gaussian_entropy(source["log_std"]).mean()
+        value_loss = 0.5 * (parts["source"]["value_loss"] + parts["unauthorized"]["value_loss"])
+        entropy = networks.gaussian_entropy(log_std[:size]).mean()
         loss = -objective + config.vf_coef * value_loss - config.ent_coef * entropy
         return loss, {**term_values, "tcrl_objective": objective,
-                      "unauthorized_objective": unauthorized["objective"], "mmd": mmd_value,
-                      "l_mmd": l_mmd, "kl": kl, "value_loss": value_loss, "entropy": entropy,
-                      "approx_kl": source["approx_kl"],
-                      "clip_fraction": jnp.mean(jnp.abs(source["ratio"] - 1) > config.clip_eps)}
+                      "unauthorized_objective": parts["unauthorized"]["objective"],
+                      "mmd": mmd_value, "l_mmd": l_mmd, "kl": kl, "value_loss": value_loss,
+                      "entropy": entropy, "approx_kl": parts["source"]["approx_kl"],
+                      "clip_fraction": jnp.mean(jnp.abs(parts["source"]["ratio"] - 1)
+                                                > config.clip_eps)}
