@@ -33,7 +33,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import bench_env  # noqa: E402
 import common  # noqa: E402
-from tcrl_jax import loop  # noqa: E402
+from tcrl_jax import loop, sharding  # noqa: E402
 from tcrl_jax.agents.ppo import PPO, PPOConfig  # noqa: E402
 from tcrl_jax.envs import batched, domains  # noqa: E402
 
@@ -44,7 +44,8 @@ def time_ours(robot: str, num_envs: int, config: PPOConfig, num_runs: int, colle
     ppo = PPO(config, env.observation_size, env.action_size, env.num_envs)
     keys, _ = loop.keys_for_seeds(0, num_runs)
     start = time.perf_counter()
-    state = loop.init_seeds(ppo, env, keys, None, batching)
+    state = sharding.place_state(loop.init_seeds(ppo, env, keys, None, batching),
+                                 sharding.make_mesh())
     state, metrics = loop.train_chunk(ppo, env, state, collects, batching)
     jax.block_until_ready(metrics)
     compile_s = time.perf_counter() - start
@@ -74,7 +75,7 @@ def time_tcrl(robot: str, num_envs: int, config: PPOConfig, collects: int, calls
                    authorized_size=max(2048, config.minibatch_size))
     keys, _ = loop.keys_for_seeds(0, 1)
     start = time.perf_counter()
-    state = loop.init_seeds(trainer, env, keys)
+    state = sharding.place_state(loop.init_seeds(trainer, env, keys), sharding.make_mesh())
     state, metrics = loop.train_chunk(trainer, env, state, collects)
     jax.block_until_ready(metrics)
     compile_s = time.perf_counter() - start

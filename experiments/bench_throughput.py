@@ -1,7 +1,8 @@
 """Throughput and scaling on one device: env steps/s, compile time and peak memory.
 
     python experiments/bench_throughput.py [--env hopper] [--envs 64,1024,4096,16384]
-        [--parts raw,ppo,tcrl,brax,vmapped,paper] [--runs 1,8,32,128] [--calls 3]
+        [--parts raw,ppo,tcrl,brax,vmapped,paper] [--brax-envs SIZES] [--runs 1,8,32,128]
+        [--calls 3]
         [--out experiments/results] [--tag gpu]
 
 Parts (each in its own process, sizes in increasing order, so that the device's
@@ -163,6 +164,7 @@ def main() -> None:
     parser.add_argument("--env", default="hopper")
     parser.add_argument("--envs", default="64,1024,4096,16384")
     parser.add_argument("--parts", default=",".join(PARTS))
+    parser.add_argument("--brax-envs", default="", help="sizes for brax (default: --envs)")
     parser.add_argument("--runs", default="1,8,32,128")
     parser.add_argument("--calls", type=int, default=3)
     parser.add_argument("--out", default=str(common.RESULTS))
@@ -173,7 +175,8 @@ def main() -> None:
     envs = [int(n) for n in args.envs.split(",")]
     runs = [int(n) for n in args.runs.split(",")]
     if args.worker:
-        sizes = runs if args.worker == "vmapped" else envs
+        sizes = {"vmapped": runs, "brax": [int(n) for n in args.brax_envs.split(",")]
+                 if args.brax_envs else envs}.get(args.worker, envs)
         worker(args.worker, args.env, sorted(sizes), args.calls, pathlib.Path(args.records))
         return
     parts = args.parts.split(",")
@@ -189,6 +192,7 @@ def main() -> None:
             # fails (out of memory, say) keeps the sizes it finished.
             done = subprocess.run([sys.executable, __file__, "--worker", part, "--env", args.env,
                                    "--envs", args.envs, "--runs", args.runs,
+                                   "--brax-envs", args.brax_envs,
                                    "--calls", str(args.calls), "--records", records.name])
             text = pathlib.Path(records.name).read_text()
         measured = json.loads(text) if text else []

@@ -1,7 +1,8 @@
 """The host loop of one training stage: compiled chunks, evaluation, logs, checkpoints.
 
 A stage trains `num_seeds` independent agents in one compiled program (`vmap` over
-a leading seed axis; one seed is the same program with an axis of 1). Each call
+a leading seed axis; one seed is the same program with an axis of 1), with the
+environments split over every local device (`sharding.py`). Each call
 runs `collects_per_call` iterations in one `lax.scan`, then the host writes one
 metrics row per seed, evaluates when due, and checkpoints when due. A stage folder
 with a `summary.json` is finished; one with checkpoints resumes from the latest,
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from tcrl_jax import checkpoint, evaluation
+from tcrl_jax import checkpoint, evaluation, sharding
 from tcrl_jax.logging import MetricsLogger, Progress, write_json
 
 SUMMARY = "summary.json"
@@ -167,6 +168,10 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
         template = jax.eval_shape(lambda k: init_seeds(trainer, env, k, policy), keys)
         state = ckpts.restore(template, resumed_at)
         print(f"[{name}] resuming from the checkpoint at {resumed_at:,} env steps")
+    mesh = sharding.make_mesh()
+    state = sharding.place_state(state, mesh)
+    if mesh.devices.size > 1:
+        print(f"[{name}] {sharding.describe(state, mesh)}")
     logger = MetricsLogger(stage_dir, resume_after=resumed_at)
     progress = Progress(name, schedule.total_steps)
     last_return = np.full(num_seeds, np.nan)

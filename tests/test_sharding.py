@@ -1,0 +1,93 @@
+"""The environment batch split over 4 simulated CPU devices trains as on one device.
+
+jax fixes its device count when it starts, so each case runs in a fresh Python with
+XLA_FLAGS=--xla_force_host_platform_device_count=4 and compares, in that process,
+training on a one-device mesh with training on the four-device mesh.
+"""
+
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from tcrl_jax import sharding
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+SCRIPT = textwrap.dedent("""
+    import sys
+    import jax, numpy as np
+    from tcrl_jax import loop, sharding
+    from tcrl_jax.agents.ppo import PPO, PPOConfig
+
+    assert jax.device_count() == 4, jax.devices()
+    task, num_seeds, num_envs = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    keys, _ = loop.keys_for_seeds(3, num_seeds)
+    if task == "point":
+        from point_reach import PointReach
+        env = PointReach(num_envs)
+        trainer = PPO(PPOConfig(steps_per_collect=num_envs * 8, minibatch_size=num_envs * 2,
+                                epochs=2, hidden=(16, 16)), 2, 1, num_envs)
+        fixed = {}
+    else:  # TCRL on hopper: half source, half one unauthorized domain
+        from tcrl_jax.envs import batched, domains
+        from tcrl_jax.tcrl.trainer import TCRL, TCRLConfig, authorized_data
+        half = num_envs // 2
+        env = batched.make_mixed_env(domains.Domain("hopper"), [domains.Domain.parse(
+            "hopper", "mass.torso=1.3")], half, half, episode_length=20)
+        trainer = TCRL(PPOConfig(steps_per_collect=num_envs * 8, minibatch_size=16, epochs=1),
+                       TCRLConfig(), env.observation_size, env.action_size, half, half,
+                       authorized_size=16)
+        states = jax.random.normal(jax.random.key(6), (16, env.observation_size))
+        auth = authorized_data(trainer.actor, trainer.init_policy(jax.random.key(5)), states,
+                               trainer.normalize)
+        fixed = {"authorized": jax.tree.map(lambda x: x[None], auth)}
+    results = {}
+    for devices in (1, 4):
+        mesh = sharding.make_mesh(devices)
+        state = sharding.place_state(loop.init_seeds(trainer, env, keys).replace(**fixed), mesh)
+        for _ in range(2):  # the second call runs on the first call's output placement
+            state, metrics = loop.train_chunk(trainer, env, state, 2)
+        leaf = jax.tree.leaves(state.env_state)[0]
+        results[devices] = (state, metrics, len(leaf.sharding.device_set))
+    (one, one_metrics, one_devices), (four, four_metrics, four_devices) = results[1], results[4]
+    assert one_devices == 1 and four_devices == 4, (one_devices, four_devices)
+    for a, b in zip(jax.tree.leaves((one.params, one.obs_stats, one_metrics)),
+                    jax.tree.leaves((four.params, four.obs_stats, four_metrics))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
+    print(sharding.describe(four, sharding.make_mesh(4)))
+""")
+
+
+def run_on_four_devices(*args: str) -> str:
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+           "JAX_PLATFORMS": "cpu",
+           "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
+    done = subprocess.run([sys.executable, "-c", SCRIPT, *args], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
+def test_ppo_with_environments_split_over_four_devices_equals_one_device():
+    assert "environments split 2 per device" in run_on_four_devices("point", "1", "8")
+
+
+def test_many_runs_of_few_environments_are_split_by_seed():
+    # 4 seeds of 2 environments: 2 does not divide by 4, so the seed axis is split.
+    assert "seeds split 1 per device" in run_on_four_devices("point", "4", "2")
+
+
+def test_tcrl_on_hopper_split_over_four_devices_equals_one_device():
+    assert "environments split 1 per device" in run_on_four_devices("tcrl", "1", "4")
+
+
+def test_split_axis_and_mesh_size_checks():
+    assert sharding.split_axis((4, 8, 3), 4) == 1
+    assert sharding.split_axis((4, 6, 3), 4) == 0
+    assert sharding.split_axis((3, 6), 4) is None
+    with pytest.raises(ValueError, match="devices=99: this host has"):
+        sharding.make_mesh(99)
