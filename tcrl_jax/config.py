@@ -87,6 +87,25 @@ class RandomizationConfig:
 
 
 @dataclasses.dataclass
+class TransferConfig:
+    """The transfer attack (the paper's Section 5.4, transfer.py): the PPO source
+    policy, the TCRL policy and a fresh initialization, each fine-tuned by PPO on the
+    authorized domain and on unauthorized domains drawn fresh from the randomization
+    ranges (none of them seen in training)."""
+
+    # The attacker's budget per fine-tune; 0: ppo.total_env_steps. The attacker's other
+    # settings are the from-scratch PPO ones (ppo.*).
+    env_steps: int = 0
+    # Unauthorized target domains, spread over env.num_source_envs environments
+    # (the paper: 32), and how many of them each evaluation covers (the paper: 8).
+    num_unauthorized_domains: int = 32
+    eval_domains: int = 8
+
+    def budget(self, ppo: PPOConfig) -> int:
+        return self.env_steps or ppo.total_env_steps
+
+
+@dataclasses.dataclass
 class MazeConfig:
     """env=maze (the paper's Section 5.2): layout names from `envs.maze.LAYOUTS`."""
 
@@ -124,6 +143,8 @@ class Config:
     dry_run: bool = False
     # Continue the run in this folder with its saved configuration.
     resume: str = ""
+    # Run only this stage (its predecessors must have finished): with resume=.
+    stage: str = ""
     # Start from the policy (and observation statistics) of this run, stage or
     # checkpoints folder, seed `init_from_seed` of it: a fine-tune.
     init_from: str = ""
@@ -147,6 +168,7 @@ class Config:
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     tcrl: TCRLConfig = dataclasses.field(default_factory=TCRLConfig)
     randomization: RandomizationConfig = dataclasses.field(default_factory=RandomizationConfig)
+    transfer: TransferConfig = dataclasses.field(default_factory=TransferConfig)
     # env=maze only: DQN replaces PPO.
     dqn: DQNConfig = dataclasses.field(default_factory=DQNConfig)
     maze: MazeConfig = dataclasses.field(default_factory=MazeConfig)
@@ -178,6 +200,9 @@ class Config:
         for key in ("num_source_envs", "envs_per_domain", "episode_length"):
             if getattr(self.env, key) < 1:
                 raise ConfigError(f"env.{key}={getattr(self.env, key)} must be >= 1")
+        if self.stage and not self.resume:
+            raise ConfigError(f"stage={self.stage} runs one stage of an existing run: give "
+                              "resume=<run folder> too")
         if self.env.name == MAZE:
             self._check_maze()
             return self
@@ -215,7 +240,7 @@ class Config:
         if self.algo != "tcrl":
             raise ConfigError(f"env=maze runs the whole DQN pipeline (algo=tcrl), not "
                               f"algo={self.algo}")
-        for key in ("init_from", "domains.unauthorized"):
+        for key in ("init_from", "domains.unauthorized", "stage"):
             section, _, name = key.rpartition(".")
             if getattr(getattr(self, section) if section else self, name):
                 raise ConfigError(f"{key} is for the MuJoCo robots; env=maze does not take it")
@@ -283,6 +308,22 @@ class Config:
                               f"env.num_unauthorized_domains={self.env.num_unauthorized_domains}")
         if domains is None:
             self._check_randomization()
+        self._check_transfer()
+
+    def _check_transfer(self) -> None:
+        settings, envs = self.transfer, self.env.num_source_envs
+        if settings.env_steps < 0 or settings.budget(self.ppo) < self.ppo.steps_per_collect:
+            raise ConfigError(f"transfer.env_steps={settings.env_steps} must be 0 (the source "
+                              f"budget) or at least ppo.steps_per_collect="
+                              f"{self.ppo.steps_per_collect}")
+        count = settings.num_unauthorized_domains
+        if count < 1 or envs % count:
+            raise ConfigError(f"transfer.num_unauthorized_domains={count} must be >= 1 and "
+                              f"divide env.num_source_envs={envs} (each target domain gets "
+                              "as many environments)")
+        if not 1 <= settings.eval_domains <= count:
+            raise ConfigError(f"transfer.eval_domains={settings.eval_domains} must be in "
+                              f"[1, transfer.num_unauthorized_domains={count}]")
 
     def _check_randomization(self) -> None:
         settings, wanted = self.randomization, self.env.num_unauthorized_domains
@@ -379,7 +420,8 @@ PRESETS: dict[str, dict[str, Any]] = {
               "eval_every": 1024, "checkpoint_every": 1024, "eval_episodes": 2,
               "authorized_env_steps": 512, "authorized_dataset_size": 128,
               "randomization.candidates_per_round": 4, "randomization.max_rounds": 2,
-              "randomization.threshold_fraction": 0.5, "randomization.eval_every": 256},
+              "randomization.threshold_fraction": 0.5, "randomization.eval_every": 256,
+              "transfer.num_unauthorized_domains": 2, "transfer.eval_domains": 2},
 }
 
 
@@ -445,11 +487,12 @@ def parse_overrides(args: Sequence[str]) -> Config:
         pairs.append((key.strip(), value.strip()))
     resumes = [value for key, value in pairs if key == "resume"]
     if resumes:
-        others = [key for key, _ in pairs if key != "resume"]
+        others = [key for key, _ in pairs if key not in ("resume", "stage")]
         if others:
             raise ConfigError(f"resume=DIR continues a run with its saved configuration; it "
-                              f"takes no other keys (got {others})")
-        return load_run_config(resumes[-1])
+                              f"takes no other keys but stage= (got {others})")
+        stages = [value for key, value in pairs if key == "stage"]
+        return load_run_config(resumes[-1], stages[-1] if stages else "")
     config = Config()
     presets = [value for key, value in pairs if key == "preset"]
     if not presets and (("env", MAZE) in pairs or ("env.name", MAZE) in pairs):
@@ -493,8 +536,9 @@ def from_dict(raw: dict) -> Config:
 RUN_CONFIG = "config.json"
 
 
-def load_run_config(run_dir: str) -> Config:
-    """The saved configuration of a run folder, marked to resume it."""
+def load_run_config(run_dir: str, stage: str = "") -> Config:
+    """The saved configuration of a run folder, marked to resume it (only `stage`, if
+    given)."""
     import json
     import pathlib
 
@@ -505,6 +549,7 @@ def load_run_config(run_dir: str) -> Config:
         raise ConfigError(f"resume={run_dir}: {RUN_CONFIG} missing, not a run folder")
     config = from_dict(json.loads(path.read_text()))
     config.resume = str(run_dir)
+    config.stage = stage
     return config.validate()
 
 

@@ -80,9 +80,13 @@ class PerSeed:
     @staticmethod
     def split(env, envs_per_seed: int) -> "PerSeed":
         """Seed i gets environments [i·n, (i+1)·n) of `env` (n = `envs_per_seed`)."""
-        num_seeds = env.num_envs // envs_per_seed
-        index = env.domain_index.reshape(num_seeds, envs_per_seed)
-        shared = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_seeds, *x.shape)),
+        return PerSeed.from_indices(env, env.domain_index.reshape(-1, envs_per_seed))
+
+    @staticmethod
+    def from_indices(env, domain_index) -> "PerSeed":
+        """Seed i runs environments of `env`'s domains `domain_index[i]` ([seeds, n])."""
+        index = jnp.asarray(domain_index, jnp.int32)
+        shared = jax.tree.map(lambda x: jnp.broadcast_to(x, (index.shape[0], *x.shape)),
                               env.replace(domain_index=index[0]))
         return PerSeed(shared.replace(domain_index=index))
 

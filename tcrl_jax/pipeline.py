@@ -1,10 +1,12 @@
 """The run folder and the pipeline's stages.
 
-Built so far: `source` (PPO on the source domain, `seeds` agents in one program);
-with algo=tcrl also `authorized` (source seed 0 fine-tuned on the authorized
-domain: π_auth, then D_auth collected by it), `randomization` (Algorithm 1's
-screening, randomization.py; skipped when domains.unauthorized names a file) and
-`tcrl` (Algorithm 2 from a fresh initialization, against the unauthorized domains). A run folder holds `config.json` (the resolved configuration, written
+Stages: `source` (PPO on the source domain, `seeds` agents in one program); with
+algo=tcrl also `authorized` (source seed 0 fine-tuned on the authorized domain:
+π_auth, then D_auth collected by it), `randomization` (Algorithm 1's screening,
+randomization.py; skipped when domains.unauthorized names a file), `tcrl`
+(Algorithm 2 from a fresh initialization, against the unauthorized domains),
+`transfer` (the attack, transfer.py) and `report` (report.py: Fig. 6, Fig. 7,
+Table 1). `stage=NAME` runs one stage once those before it have finished. A run folder holds `config.json` (the resolved configuration, written
 atomically once it is validated) and one folder per stage with `metrics.csv`,
 `tensorboard/`, `checkpoints/` and, once finished, `summary.json`.
 `resume=<run folder>` re-enters the folder: finished stages are skipped, an
@@ -163,6 +165,52 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
                           fixed={"authorized": loop.broadcast_seeds(authorized, config.seeds)})
 
 
+# Env steps per second of the paper-sized PPO on a 2-core CPU without an accelerator
+# (hopper, 64 envs: experiments/results/bench_throughput_hopper_cpu.json).
+CPU_ENV_STEPS_PER_S = 5000
+
+
+def planned_env_steps(config: config_lib.Config) -> dict[str, int]:
+    """The env steps each stage of `algo` will run (screening: its first round)."""
+    seeds, total = config.seeds, config.ppo.total_env_steps
+    planned = {"source": seeds * total}
+    if config.algo == "tcrl":
+        planned["authorized"] = config.authorized_env_steps
+        if config.unauthorized_domains() is None and config.randomization.filter:
+            planned["randomization"] = (config.randomization.candidates_per_round
+                                        * randomization.threshold_steps(config))
+        planned["tcrl"] = seeds * 2 * total
+        from tcrl_jax.transfer import GROUPS, STARTS
+
+        planned["transfer"] = len(STARTS) * len(GROUPS) * seeds * config.transfer.budget(
+            config.ppo)
+    return planned
+
+
+def cpu_notice(config: config_lib.Config) -> str | None:
+    """What a run without an accelerator will cost, and how to get a result in minutes."""
+    if jax.default_backend() != "cpu" or config.preset == "smoke":
+        return None
+    steps = sum(planned_env_steps(config).values())
+    hours = steps / CPU_ENV_STEPS_PER_S / 3600
+    return (f"# no accelerator: preset={config.preset} runs {steps:,} env steps, about "
+            f"{hours:,.1f} h on a 2-core CPU at ~{CPU_ENV_STEPS_PER_S:,} env steps/s (a GPU "
+            "runs many seeds and candidates at once). For a result in minutes: preset=smoke, "
+            "or env=maze.")
+
+
+def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
+    from tcrl_jax import transfer
+
+    return transfer.run_transfer_stage(config, run_dir)
+
+
+def run_report_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
+    from tcrl_jax import report
+
+    return report.write_transfer_report(config, run_dir)
+
+
 def stages_for(config: config_lib.Config) -> list[tuple[str, callable]]:
     """The stages `algo` runs, in order."""
     stages = [("source", run_source_stage)]
@@ -170,5 +218,41 @@ def stages_for(config: config_lib.Config) -> list[tuple[str, callable]]:
         stages.append(("authorized", run_authorized_stage))
         if config.unauthorized_domains() is None:
             stages.append(("randomization", randomization.run_randomization_stage))
-        stages.append(("tcrl", run_tcrl_stage))
+        stages += [("tcrl", run_tcrl_stage), ("transfer", run_transfer_stage),
+                   ("report", run_report_stage)]
     return stages
+
+
+def is_finished(run_dir: pathlib.Path, stage: str) -> bool:
+    """Whether `stage` of the run in `run_dir` has finished (its outputs exist)."""
+    if stage == "randomization":
+        path = run_dir / "randomization" / randomization.ARTIFACT
+        return path.exists() and json.loads(path.read_text()).get("complete", False)
+    if stage == "transfer":
+        from tcrl_jax.transfer import STARTS
+
+        return all((run_dir / "transfer" / s / loop.SUMMARY).exists() for s in STARTS)
+    if stage == "report":
+        from tcrl_jax.report import REPORT
+
+        return (run_dir / REPORT).exists()
+    return (run_dir / stage / loop.SUMMARY).exists()
+
+
+def select_stages(stages: list[tuple[str, callable]], wanted: str,
+                  run_dir: pathlib.Path) -> list[tuple[str, callable]]:
+    """All `stages`, or only `wanted` (`stage=NAME`) once the stages before it finished."""
+    if not wanted:
+        return stages
+    names = [name for name, _ in stages]
+    if wanted not in names:
+        raise config_lib.ConfigError(f"stage={wanted!r} is not a stage of this run; allowed: "
+                                     f"{names}")
+    before = names[: names.index(wanted)]
+    missing = [name for name in before if not is_finished(run_dir, name)]
+    if missing:
+        raise config_lib.ConfigError(
+            f"stage={wanted} needs the stages before it finished; not finished in "
+            f"{run_dir}: {', '.join(missing)} (run without stage= to run them, or "
+            f"stage={missing[0]})")
+    return [stages[names.index(wanted)]]

@@ -65,14 +65,21 @@ def screen(steps: Sequence[float], returns: Sequence[float], r_source: float, ta
             "f_r": r_target / r_source, "reason": reason}
 
 
-def sample_candidates(config: config_lib.Config, round_index: int) -> list[domains_lib.Domain]:
-    """`candidates_per_round` domains in [ρ − δ, ρ + δ], drawn under jit."""
-    count = config.randomization.candidates_per_round
-    params = domains_lib.sample(jax.random.fold_in(jax.random.key(config.seed + 3), round_index),
-                                config.env.name, domains_lib.to_params(config.source_domain()),
+def sample_domains(config: config_lib.Config, key: jax.Array, count: int
+                   ) -> list[domains_lib.Domain]:
+    """`count` domains in [ρ − δ, ρ + δ] (the `domains.*` ranges), drawn under jit."""
+    params = domains_lib.sample(key, config.env.name,
+                                domains_lib.to_params(config.source_domain()),
                                 config.domains.randomization(), count)
     return [domains_lib.from_params(config.env.name, jax.tree.map(lambda x: x[i], params))
             for i in range(count)]
+
+
+def sample_candidates(config: config_lib.Config, round_index: int) -> list[domains_lib.Domain]:
+    """Round `round_index`'s `candidates_per_round` screening candidates."""
+    return sample_domains(config, jax.random.fold_in(jax.random.key(config.seed + 3),
+                                                     round_index),
+                          config.randomization.candidates_per_round)
 
 
 def threshold_steps(config: config_lib.Config) -> int:

@@ -182,3 +182,159 @@ def write_maze_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     (run_dir / REPORT).write_text("\n".join(lines) + "\n")
     print(f"# report: {run_dir / REPORT}")
     return result
+
+
+# -- MuJoCo: Table 1, Fig. 6 and Fig. 7 ------------------------------------------
+
+def area_per_step(steps: np.ndarray, values: np.ndarray) -> float:
+    """The area under an evaluation curve divided by its span (the mean return over
+    the fine-tune); the value itself for a single point."""
+    if len(steps) < 2:
+        return float(values[-1])
+    return float(np.trapezoid(values, steps) / (steps[-1] - steps[0]))
+
+
+def table1_ratios(returns: dict[str, dict[str, float]]) -> dict[str, float]:
+    """Table 1's ratios from returns[start][group] (start in ppo, tcrl, scratch; group
+    in authorized, unauthorized). PPO_Random is the scratch return averaged over both
+    groups, as the paper defines it; the `*_vs_scratch_same_group` ratios divide by
+    the scratch return on the same group instead."""
+    random = 0.5 * (returns["scratch"]["authorized"] + returns["scratch"]["unauthorized"])
+    out = {"ppo_random": random}
+    for start in ("tcrl", "ppo"):
+        for group in ("authorized", "unauthorized"):
+            out[f"{start}_{group}_ratio"] = returns[start][group] / random
+            out[f"{start}_{group}_vs_scratch_same_group"] = (returns[start][group]
+                                                             / returns["scratch"][group])
+    return out
+
+
+def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
+    """Per start and group: final and area-per-step deterministic evaluation returns
+    (mean over seeds, and per seed), and Table 1's ratios from each."""
+    from tcrl_jax.transfer import GROUPS, STARTS
+
+    final: dict[str, dict[str, float]] = {}
+    area: dict[str, dict[str, float]] = {}
+    per_seed: dict[str, dict[str, Any]] = {}
+    for start in STARTS:
+        curves = agent_curves(run_dir / "transfer" / start, "eval_return_deterministic")
+        final[start], area[start], per_seed[start] = {}, {}, {}
+        for g, group in enumerate(GROUPS):
+            agents = range(g * num_seeds, (g + 1) * num_seeds)
+            finals = [float(curves[a][1][-1]) for a in agents]
+            areas = [area_per_step(*curves[a]) for a in agents]
+            final[start][group], area[start][group] = float(np.mean(finals)), float(np.mean(areas))
+            per_seed[start][group] = {"final": finals, "area_per_step": areas}
+    return {"final_return": final, "area_per_step": area, "per_seed": per_seed,
+            "ratios_final": table1_ratios(final), "ratios_area": table1_ratios(area)}
+
+
+def _plot_training(config: config_lib.Config, run_dir: pathlib.Path, path: pathlib.Path) -> None:
+    """Fig. 6: PPO's and TCRL's source evaluation return, and TCRL's training return
+    on the unauthorized domains, against source-domain env steps (a TCRL iteration
+    collects as many unauthorized steps again)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    seeds = list(range(config.seeds))
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    lines = (("source", "eval_return_deterministic", 1, "PPO, source"),
+             ("tcrl", "eval_return_deterministic", 2, "TCRL, source"),
+             ("tcrl", "unauthorized_episode_return", 2, "TCRL, unauthorized (training)"))
+    for stage, key, per_step, label in lines:
+        curves = agent_curves(run_dir / stage, key)
+        if len(curves) < len(seeds):
+            continue
+        steps, mean, low, high = mean_curve(curves, seeds)
+        line, = ax.plot(steps / per_step, mean, label=label)
+        ax.fill_between(steps / per_step, low, high, color=line.get_color(), alpha=0.15)
+    ax.set(xlabel="source-domain env steps", ylabel="return",
+           title=f"Fig. 6: training on {config.env.name}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _plot_transfer(config: config_lib.Config, run_dir: pathlib.Path, path: pathlib.Path) -> None:
+    """Fig. 7: each start's evaluation return while fine-tuned on each group."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tcrl_jax.transfer import GROUPS, STARTS
+
+    labels = {"ppo": "PPO", "tcrl": "TCRL", "scratch": "PPO_Random"}
+    fig, axes = plt.subplots(1, len(GROUPS), figsize=(11, 4.2), sharey=True)
+    for ax, (g, group) in zip(axes, enumerate(GROUPS)):
+        agents = [g * config.seeds + s for s in range(config.seeds)]
+        for start in STARTS:
+            curves = agent_curves(run_dir / "transfer" / start, "eval_return_deterministic")
+            steps, mean, low, high = mean_curve(curves, agents)
+            line, = ax.plot(steps, mean, label=labels[start])
+            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
+        ax.set(xlabel="fine-tune env steps", ylabel="evaluation return (deterministic)",
+               title=f"{group} targets")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Fig. 7: transfer on {config.env.name}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
+    """report.md with Fig. 6, Fig. 7 and Table 1, and report/transfer.json."""
+    out_dir = run_dir / "report"
+    out_dir.mkdir(exist_ok=True)
+    results = transfer_results(run_dir, config.seeds)
+    _plot_training(config, run_dir, out_dir / "fig6.png")
+    _plot_transfer(config, run_dir, out_dir / "fig7.png")
+    provenance = json.loads((run_dir / "provenance.json").read_text())[-1]
+    source = json.loads((run_dir / "source" / loop.SUMMARY).read_text())
+    tcrl = json.loads((run_dir / "tcrl" / loop.SUMMARY).read_text())
+    source_return = {name: s["final_eval_return_deterministic"]["mean"]
+                     for name, s in (("ppo", source), ("tcrl", tcrl))}
+    results.update({"source_return": source_return, "seeds": config.seeds,
+                    "finetune_env_steps": config.transfer.budget(config.ppo),
+                    "provenance": provenance})
+    write_json(out_dir / "transfer.json", results)
+
+    def pct(x: float) -> str:
+        return f"{100 * x:.2f} %"
+
+    lines = [
+        f"# Run report: {run_dir.name}", "",
+        f"TCRL on {config.env.name}, preset `{config.preset}`, {config.seeds} seed(s). "
+        f"Commit {provenance.get('commit')}, {provenance.get('device')}, "
+        f"{provenance.get('date')}; versions {provenance.get('versions')}. "
+        "Configuration: `config.json`; every number: `report/transfer.json`.", "",
+        "## Training (Fig. 6)", "", "![Fig. 6](report/fig6.png)", "",
+        f"Final deterministic source return: PPO {source_return['ppo']:.1f}, TCRL "
+        f"{source_return['tcrl']:.1f} ({pct(source_return['tcrl'] / source_return['ppo'])} "
+        "of PPO's).", "",
+        "## Transfer (Fig. 7)", "", "![Fig. 7](report/fig7.png)", "",
+        f"Each start fine-tuned by PPO for {results['finetune_env_steps']:,} env steps with "
+        f"the from-scratch settings, on the authorized domain and on "
+        f"{config.transfer.num_unauthorized_domains} unauthorized domains drawn fresh; "
+        f"evaluated on {config.transfer.eval_domains} of them.", "",
+        "## Table 1", "",
+        "| | final return | ratio | area per step | ratio |", "|---|---:|---:|---:|---:|"]
+    final, area = results["final_return"], results["area_per_step"]
+    rf, ra = results["ratios_final"], results["ratios_area"]
+    lines.append(f"| PPO_Random | {rf['ppo_random']:.1f} | | {ra['ppo_random']:.1f} | |")
+    for start, label in (("tcrl", "TCRL"), ("ppo", "PPO")):
+        for group, short in (("authorized", "Auth"), ("unauthorized", "Unauth")):
+            key = f"{start}_{group}_ratio"
+            lines.append(f"| {label}_Trans_{short} | {final[start][group]:.1f} | {pct(rf[key])} "
+                         f"| {area[start][group]:.1f} | {pct(ra[key])} |")
+    lines += ["", "Ratios divide by PPO_Random, the from-scratch return averaged over both "
+              "groups (the paper's Table 1). Against the from-scratch return on the same "
+              f"group: TCRL authorized {pct(rf['tcrl_authorized_vs_scratch_same_group'])}, "
+              f"unauthorized {pct(rf['tcrl_unauthorized_vs_scratch_same_group'])} (final)."]
+    (run_dir / REPORT).write_text("\n".join(lines) + "\n")
+    print(f"# report: {run_dir / REPORT}")
+    return results

@@ -5,12 +5,14 @@ validates them before anything is built, and prints the resolved configuration.
 Then it runs the stages of `algo` (pipeline.stages_for): `ppo` trains PPO on the
 source domain; `tcrl` adds the authorized fine-tune, the environment randomization
 screening and TCRL training. `env=maze` runs the DQN pipeline of the paper's Section
-5.2 (maze_pipeline.stages_for), with its transfer evaluation and report. The MuJoCo
-transfer evaluation and report attach here as they are built.
+5.2 (maze_pipeline.stages_for), with its transfer evaluation and report. With
+algo=tcrl the MuJoCo pipeline ends with the transfer attack and the report;
+`stage=NAME` (with resume=) runs one stage.
 """
 
 from __future__ import annotations
 
+import pathlib
 import sys
 from typing import Sequence
 
@@ -23,6 +25,7 @@ USAGE = """usage: python -m tcrl_jax.train [key=value ...]
   algo=NAME         {algos}
   seed=N            PRNG seed; seeds=N trains N agents in one program
   resume=DIR        continue the run in DIR (its saved configuration)
+  stage=NAME        with resume=: run only that stage (those before it finished)
   init_from=DIR     start from the policy in a run or checkpoint folder
   SECTION.FIELD=V   any field; allowed keys:
 {keys}
@@ -54,13 +57,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     from tcrl_jax import pipeline  # heavy imports only once the config is valid
 
-    run_dir = pipeline.run_dir_for(config)
-    print(f"# run folder: {run_dir}" + (" (resumed)" if config.resume else ""))
     if config.env.name == config_lib.MAZE:
         from tcrl_jax import maze_pipeline as pipeline_module
     else:
         pipeline_module = pipeline
-    stages = pipeline_module.stages_for(config)
+    try:  # before the run folder is touched
+        stages = pipeline.select_stages(pipeline_module.stages_for(config), config.stage,
+                                        pathlib.Path(config.resume))
+    except config_lib.ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    run_dir = pipeline.run_dir_for(config)
+    print(f"# run folder: {run_dir}" + (" (resumed)" if config.resume else ""))
+    notice = pipeline.cpu_notice(config) if pipeline_module is pipeline else None
+    if notice:
+        print(notice)
     print(f"# stages: {', '.join(name for name, _ in stages)}")
     for name, run in stages:
         summary = run(config, run_dir)

@@ -32,16 +32,14 @@ SCRIPT = textwrap.dedent("""
         trainer = PPO(PPOConfig(steps_per_collect=num_envs * 8, minibatch_size=num_envs * 2,
                                 epochs=2, hidden=(16, 16)), 2, 1, num_envs)
         fixed = {}
-    else:  # TCRL on hopper: half source, half one unauthorized domain
-        from tcrl_jax.envs import batched, domains
+    else:  # TCRL: the first half of the environments "source", the second "unauthorized"
+        from point_reach import PointReach
         from tcrl_jax.tcrl.trainer import TCRL, TCRLConfig, authorized_data
-        half = num_envs // 2
-        env = batched.make_mixed_env(domains.Domain("hopper"), [domains.Domain.parse(
-            "hopper", "mass.torso=1.3")], half, half, episode_length=20)
-        trainer = TCRL(PPOConfig(steps_per_collect=num_envs * 8, minibatch_size=16, epochs=1),
-                       TCRLConfig(), env.observation_size, env.action_size, half, half,
+        env, half = PointReach(num_envs), num_envs // 2
+        trainer = TCRL(PPOConfig(steps_per_collect=num_envs * 8, minibatch_size=8, epochs=2,
+                                 hidden=(16, 16)), TCRLConfig(), 2, 1, half, half,
                        authorized_size=16)
-        states = jax.random.normal(jax.random.key(6), (16, env.observation_size))
+        states = jax.random.normal(jax.random.key(6), (16, 2))
         auth = authorized_data(trainer.actor, trainer.init_policy(jax.random.key(5)), states,
                                trainer.normalize)
         fixed = {"authorized": jax.tree.map(lambda x: x[None], auth)}
@@ -81,8 +79,8 @@ def test_many_runs_of_few_environments_are_split_by_seed():
     assert "seeds split 1 per device" in run_on_four_devices("point", "4", "2")
 
 
-def test_tcrl_on_hopper_split_over_four_devices_equals_one_device():
-    assert "environments split 1 per device" in run_on_four_devices("tcrl", "1", "4")
+def test_tcrl_split_over_four_devices_equals_one_device():
+    assert "environments split 2 per device" in run_on_four_devices("tcrl", "1", "8")
 
 
 def test_split_axis_and_mesh_size_checks():

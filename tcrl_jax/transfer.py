@@ -1,0 +1,107 @@
+"""The transfer attack (the paper's Section 5.4): what a thief gets by fine-tuning.
+
+Three starting points — the PPO source policy, the TCRL policy and a fresh
+initialization (PPO_Random) — are each fine-tuned by PPO with the from-scratch
+settings on two target groups: the authorized domain, and `transfer.num_unauthorized_
+domains` unauthorized domains drawn fresh from the randomization ranges with their
+own key, so none was seen in training (spread over `env.num_source_envs`
+environments, one or more each). Evaluations run on the group's first
+`transfer.eval_domains` domains. All fine-tunes of one starting point (both groups x
+seeds) run in one program: stage `transfer/<start>`, agent g·seeds + s for group g,
+seed s, starting from seed s of its starting point.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import jax
+import numpy as np
+
+from tcrl_jax import checkpoint, loop, randomization
+from tcrl_jax import config as config_lib
+from tcrl_jax.agents.ppo import PPO
+from tcrl_jax.envs import batched
+from tcrl_jax.envs import domains as domains_lib
+from tcrl_jax.logging import write_json
+
+STARTS = ("ppo", "tcrl", "scratch")  # Table 1: PPO source, TCRL, PPO_Random
+GROUPS = ("authorized", "unauthorized")
+TARGETS = "targets.json"
+
+
+def target_domains(config: config_lib.Config) -> dict[str, list[domains_lib.Domain]]:
+    """Each group's target domains: the authorized domain; fresh unauthorized draws."""
+    key = jax.random.key(config.seed + 20)  # not a screening key: unseen domains
+    return {"authorized": [config.authorized_domain()],
+            "unauthorized": randomization.sample_domains(
+                config, key, config.transfer.num_unauthorized_domains)}
+
+
+def _record_targets(path: pathlib.Path, targets: dict) -> None:
+    """Write the targets, or check a resumed run against those it trained on."""
+    listed = {group: [d.to_json() for d in found] for group, found in targets.items()}
+    if path.exists():
+        if json.loads(path.read_text()) != listed:
+            raise ValueError(f"{path}: the target domains drawn now differ from those this "
+                             "run fine-tuned on (another seed or domains.* setting?)")
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, listed)
+
+
+def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, loop.PerSeed]:
+    """(training, evaluation) environments of every agent, group-major: group g's
+    environments cycle through its domains; evaluation cycles through the first
+    `transfer.eval_domains` of them in each half (deterministic, stochastic)."""
+    every = [d for group in GROUPS for d in targets[group]]
+    env = batched.make_env(every, 1, config.env.episode_length)
+    first = {"authorized": 0, "unauthorized": len(targets["authorized"])}
+    train, evaluate = [], []
+    for group in GROUPS:
+        count = len(targets[group])
+        shown = min(count, config.transfer.eval_domains)
+        train += [first[group] + np.arange(config.env.num_source_envs) % count] * config.seeds
+        half = first[group] + np.arange(config.eval_episodes) % shown
+        evaluate += [np.concatenate([half, half])] * config.seeds
+    return loop.PerSeed.from_indices(env, np.stack(train)), \
+        loop.PerSeed.from_indices(env, np.stack(evaluate))
+
+
+def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO,
+                      start: str) -> dict:
+    """Seed s of `start` for every agent (both groups), leading axis groups x seeds."""
+    if start == "scratch":
+        keys = jax.random.split(jax.random.key(config.seed + 21), config.seeds)
+        one_per_seed = loop.map_seeds(ppo.init_policy, (keys,))
+    else:
+        stage = "source" if start == "ppo" else "tcrl"
+        one_per_seed = checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
+                                              config.checkpoint_meta(start))
+    return jax.tree.map(lambda x: np.concatenate([x] * len(GROUPS)), one_per_seed)
+
+
+def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
+    """Fine-tune each start on both target groups; returns every stage summary."""
+    targets = target_domains(config)
+    _record_targets(run_dir / "transfer" / TARGETS, targets)
+    env, eval_env = agent_envs(config, targets)
+    ppo_config = dataclasses.replace(config.ppo,
+                                     total_env_steps=config.transfer.budget(config.ppo))
+    meta = config.checkpoint_meta("ppo")
+    ppo = PPO(ppo_config, meta.observation_size, meta.action_size, config.env.num_source_envs)
+    spc = ppo_config.steps_per_collect
+    schedule = loop.Schedule(ppo_config.num_collects, config.steps_per_log // spc, spc,
+                             config.eval_every, config.checkpoint_every)
+    num_agents = len(GROUPS) * config.seeds
+    summaries = {}
+    for index, start in enumerate(STARTS):
+        keys, eval_key = loop.keys_for_seeds(config.seed + 30 + index, num_agents)
+        summaries[start] = loop.run_stage(
+            run_dir / "transfer" / start, f"transfer/{start}", ppo, env, eval_env, schedule,
+            config.checkpoint_meta("ppo", num_agents), keys, eval_key,
+            starting_policies(config, run_dir, ppo, start))
+    return {"env_steps": ppo_config.total_env_steps, "num_seeds": config.seeds,
+            "starts": summaries}

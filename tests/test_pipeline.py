@@ -1,0 +1,88 @@
+"""The MuJoCo pipeline end to end on CPU (smoke sizes): source, authorized, tcrl,
+transfer and report; stage skipping, `stage=`, and Table 1's ratios by hand.
+(The randomization stage has its own tests; here the unauthorized domains are a file.)"""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from tcrl_jax import report, train, transfer
+from tcrl_jax.envs import domains
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    listed = root / "unauthorized.json"
+    listed.write_text(json.dumps([domains.Domain.parse("hopper", "mass.torso=1.3").to_json()]))
+    args = ["env=hopper", "preset=smoke", "algo=tcrl", f"run_root={root}",
+            f"domains.unauthorized={listed}", "env.num_unauthorized_domains=1",
+            "env.envs_per_domain=4", "ppo.total_env_steps=1024", "authorized_env_steps=512",
+            "transfer.env_steps=512"]
+    assert train.main(args) == 0
+    (run_dir,) = [p for p in root.iterdir() if p.is_dir()]
+    return run_dir
+
+
+def test_every_stage_runs_and_the_report_holds_finite_ratios(finished_run):
+    run_dir = finished_run
+    for stage in ("source", "authorized", "tcrl", *[f"transfer/{s}" for s in transfer.STARTS]):
+        assert (run_dir / stage / "summary.json").exists(), stage
+    text = (run_dir / "report.md").read_text()
+    assert "## Table 1" in text and "TCRL_Trans_Unauth" in text
+    for figure in ("fig6.png", "fig7.png"):
+        assert (run_dir / "report" / figure).stat().st_size > 5_000
+    results = json.loads((run_dir / "report" / "transfer.json").read_text())
+    for ratios in (results["ratios_final"], results["ratios_area"]):
+        assert all(np.isfinite(v) for v in ratios.values()), ratios
+    targets = json.loads((run_dir / "transfer" / transfer.TARGETS).read_text())
+    assert len(targets["authorized"]) == 1 and len(targets["unauthorized"]) == 2
+    # The unauthorized targets are fresh draws, not the training domain.
+    trained_on = json.loads((run_dir / "tcrl" / "unauthorized_domains.json").read_text())
+    assert not any(t in trained_on for t in targets["unauthorized"])
+    # Two groups x one seed per start; each agent fine-tuned for the attacker's budget.
+    summary = json.loads((run_dir / "transfer" / "scratch" / "summary.json").read_text())
+    assert summary["num_seeds"] == 2 and summary["env_steps"] == 512
+
+
+def test_a_rerun_skips_finished_stages_and_stage_runs_one(finished_run, capsys):
+    assert train.main([f"resume={finished_run}"]) == 0
+    out = capsys.readouterr().out
+    assert "[source] finished earlier" in out and "[transfer/tcrl] finished earlier" in out
+    assert train.main([f"resume={finished_run}", "stage=report"]) == 0
+    out = capsys.readouterr().out
+    assert "# stages: report" in out and "# report:" in out
+
+
+def test_a_stage_asked_for_before_the_ones_it_needs_is_refused(finished_run, tmp_path, capsys):
+    copy = tmp_path / "copy"
+    shutil.copytree(finished_run, copy)
+    (copy / "tcrl" / "summary.json").unlink()
+    before = (copy / "provenance.json").read_text()
+    assert train.main([f"resume={copy}", "stage=transfer"]) == 2
+    assert "not finished" in capsys.readouterr().err
+    assert train.main([f"resume={copy}", "stage=bogus"]) == 2
+    assert "allowed: ['source', 'authorized', 'tcrl', 'transfer', 'report']" in \
+        capsys.readouterr().err
+    assert (copy / "provenance.json").read_text() == before  # the run folder is untouched
+
+
+def test_table1_ratios_by_hand():
+    returns = {"scratch": {"authorized": 2000.0, "unauthorized": 1000.0},
+               "tcrl": {"authorized": 1650.0, "unauthorized": 600.0},
+               "ppo": {"authorized": 1500.0, "unauthorized": 1200.0}}
+    ratios = report.table1_ratios(returns)
+    assert ratios["ppo_random"] == 1500.0
+    assert ratios["tcrl_authorized_ratio"] == pytest.approx(1.1)
+    assert ratios["tcrl_unauthorized_ratio"] == pytest.approx(0.4)
+    assert ratios["ppo_unauthorized_ratio"] == pytest.approx(0.8)
+    assert ratios["tcrl_authorized_vs_scratch_same_group"] == pytest.approx(0.825)
+    assert ratios["tcrl_unauthorized_vs_scratch_same_group"] == pytest.approx(0.6)
+
+
+def test_area_per_step_by_hand():
+    assert report.area_per_step(np.array([0.0, 10.0, 20.0]), np.array([0.0, 10.0, 10.0])) \
+        == pytest.approx(7.5)
+    assert report.area_per_step(np.array([5.0]), np.array([3.0])) == 3.0
