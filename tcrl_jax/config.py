@@ -130,13 +130,14 @@ ENVIRONMENTS = (*registry.ROBOTS, MAZE)
 @dataclasses.dataclass
 class Config:
     preset: str = "paper"
-    # ppo: train PPO on the source domain. tcrl: PPO on the source domain, its
-    # fine-tune on the authorized domain (π_auth, D_auth), the randomization screening
-    # (Algorithm 1), then TCRL training.
-    algo: str = "ppo"
+    # tcrl (the main job): PPO on the source domain, its fine-tune on the authorized
+    # domain (π_auth, D_auth), the randomization screening (Algorithm 1), TCRL training
+    # (Algorithm 2), the transfer attack and the report. ppo: the source stage alone.
+    algo: str = "tcrl"
     seed: int = 0
-    # Independent agents trained in one compiled program (vmap over seeds).
-    seeds: int = 1
+    # Independent agents trained in one compiled program (vmap over seeds); the
+    # screening draws its fine-tuned policies from the source stage's seeds.
+    seeds: int = 3
     # Where run folders go: RUN_ROOT/<env>-<algo>-seed<seed>[x<seeds>]-<time>.
     run_root: str = "runs"
     # Print the resolved configuration and stop.
@@ -407,13 +408,14 @@ PRESETS: dict[str, dict[str, Any]] = {
              "eval_every": 2_000_000, "checkpoint_every": 2_000_000},
     # The paper's Section 5.2 (env=maze selects it): 16 source + 16 unauthorized mazes,
     # 3,000 steps each per stage. DQN settings and TCRL readings: docs/method.md.
-    "maze": {"algo": "tcrl", "env.num_source_envs": 16, "steps_per_log": 4800,
+    "maze": {"algo": "tcrl", "seeds": 1, "env.num_source_envs": 16, "steps_per_log": 4800,
              "eval_every": 4800, "checkpoint_every": 0, "eval_episodes": 8,
              "authorized_env_steps": 48_000, "authorized_dataset_size": 512,
              "tcrl.eta": 10.0, "tcrl.eta_is_learning_rate": False, "tcrl.beta": 10.0,
              "tcrl.lam": 1.0},
     # Seconds on a CPU.
-    "smoke": {"env.num_source_envs": 4, "env.num_unauthorized_domains": 2,
+    # Two seeds: the fewest the screening draws its fine-tuned policies from.
+    "smoke": {"seeds": 2, "env.num_source_envs": 4, "env.num_unauthorized_domains": 2,
               "env.envs_per_domain": 2, "env.episode_length": 100,
               "ppo.total_env_steps": 2048, "ppo.steps_per_collect": 256,
               "ppo.minibatch_size": 64, "ppo.epochs": 2, "steps_per_log": 1024,

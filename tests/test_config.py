@@ -13,7 +13,7 @@ from tcrl_jax import train
 
 def test_overrides_land_on_typed_fields():
     config = config_lib.parse_overrides(
-        ["env=walker2d", "seed=3", "env.num_source_envs=16", "domains.mass_scale=1.2",
+        ["env=walker2d", "algo=ppo", "seed=3", "env.num_source_envs=16", "domains.mass_scale=1.2",
          "domains.randomize=mass,size"])
     assert config.env.name == "walker2d" and config.seed == 3
     assert config.env.num_source_envs == 16 and config.domains.mass_scale == 1.2
@@ -22,7 +22,7 @@ def test_overrides_land_on_typed_fields():
 
 
 def test_preset_applies_first_then_overrides_win():
-    config = config_lib.parse_overrides(["env.num_source_envs=8", "preset=smoke"])
+    config = config_lib.parse_overrides(["env.num_source_envs=8", "preset=smoke", "algo=ppo"])
     assert config.preset == "smoke"
     assert config.env.num_source_envs == 8  # the user's value, whatever the order
     assert config.env.episode_length == config_lib.PRESETS["smoke"]["env.episode_length"]
@@ -68,9 +68,10 @@ def test_cli_prints_the_resolved_config_and_rejects_bad_keys(capsys, tmp_path):
 
 
 def test_cli_smoke_run_writes_a_run_folder_and_resume_skips_finished_stages(tmp_path, capsys):
-    """The main job end to end at preset=smoke: PPO on hopper for 2,048 env steps, then
+    """algo=ppo at preset=smoke: PPO on hopper for 2,048 env steps, then
     `resume=` of the finished run, and checkpoints that a fine-tune of another robot refuses."""
-    assert train.main(["env=hopper", "preset=smoke", f"run_root={tmp_path}"]) == 0
+    assert train.main(["env=hopper", "preset=smoke", "algo=ppo", "seeds=1",
+                       f"run_root={tmp_path}"]) == 0
     (run_dir,) = tmp_path.iterdir()
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["env"]["name"] == "hopper" and saved["preset"] == "smoke"
@@ -88,11 +89,11 @@ def test_cli_smoke_run_writes_a_run_folder_and_resume_skips_finished_stages(tmp_
     assert "finished earlier" in capsys.readouterr().out
     assert (run_dir / "source" / "metrics.csv").read_text() == before
     with pytest.raises(config_lib.ConfigError, match="robot='hopper'.*robot='walker2d'"):
-        config_lib.parse_overrides(["env=walker2d", f"init_from={run_dir}"])
+        config_lib.parse_overrides(["env=walker2d", f"init_from={run_dir}", "algo=ppo", "seeds=1"])
     with pytest.raises(config_lib.ConfigError, match="hidden=\\(64, 64\\).*hidden=\\(32, 32\\)"):
-        config_lib.parse_overrides(["env=hopper", "ppo.hidden=32,32", f"init_from={run_dir}"])
+        config_lib.parse_overrides(["env=hopper", "ppo.hidden=32,32", f"init_from={run_dir}", "algo=ppo", "seeds=1"])
     with pytest.raises(config_lib.ConfigError, match="init_from_seed=1: .* holds seeds 0..0"):
-        config_lib.parse_overrides(["env=hopper", "init_from_seed=1", f"init_from={run_dir}"])
+        config_lib.parse_overrides(["env=hopper", "init_from_seed=1", f"init_from={run_dir}", "algo=ppo", "seeds=1"])
 
 
 def test_module_entry_point_runs():

@@ -17,7 +17,7 @@ def finished_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     listed = root / "unauthorized.json"
     listed.write_text(json.dumps([domains.Domain.parse("hopper", "mass.torso=1.3").to_json()]))
-    args = ["env=hopper", "preset=smoke", "algo=tcrl", f"run_root={root}",
+    args = ["env=hopper", "preset=smoke", "algo=tcrl", "seeds=1", f"run_root={root}",
             f"domains.unauthorized={listed}", "env.num_unauthorized_domains=1",
             "env.envs_per_domain=4", "ppo.total_env_steps=1024", "authorized_env_steps=512",
             "transfer.env_steps=512"]
