@@ -249,7 +249,7 @@ def _plot_training(config: config_lib.Config, run_dir: pathlib.Path, path: pathl
         if len(curves) < len(seeds):
             continue
         steps, mean, low, high = mean_curve(curves, seeds)
-        line, = ax.plot(steps / per_step, mean, label=label)
+        line, = ax.plot(steps / per_step, mean, "o-", ms=3, label=label)
         ax.fill_between(steps / per_step, low, high, color=line.get_color(), alpha=0.15)
     ax.set(xlabel="source-domain env steps", ylabel="return",
            title=f"Fig. 6: training on {config.env.name}")
@@ -275,7 +275,7 @@ def _plot_transfer(config: config_lib.Config, run_dir: pathlib.Path, path: pathl
         for start in STARTS:
             curves = agent_curves(run_dir / "transfer" / start, "eval_return_deterministic")
             steps, mean, low, high = mean_curve(curves, agents)
-            line, = ax.plot(steps, mean, label=labels[start])
+            line, = ax.plot(steps, mean, "o-", ms=3, label=labels[start])
             ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
         ax.set(xlabel="fine-tune env steps", ylabel="evaluation return (deterministic)",
                title=f"{group} targets")
