@@ -27,6 +27,14 @@ import common  # noqa: E402
 from tcrl_jax.envs import batched, domains  # noqa: E402
 
 
+def sample_domains(robot: str, count: int, key) -> list[domains.Domain]:
+    """`count` domains drawn around the source with the default randomization."""
+    params = domains.sample(key, robot, domains.to_params(domains.Domain(robot)),
+                            domains.Randomization(), count)
+    return [domains.from_params(robot, jax.tree.map(lambda x: x[i], params))
+            for i in range(count)]
+
+
 def make(robot: str, num_envs: int, mixed: bool, key) -> batched.BatchedEnv:
     source = domains.Domain(robot)
     if not mixed:
@@ -34,12 +42,8 @@ def make(robot: str, num_envs: int, mixed: bool, key) -> batched.BatchedEnv:
     num_domains = 8
     if num_envs % (2 * num_domains):
         raise SystemExit(f"--envs {num_envs}: must be a multiple of {2 * num_domains}")
-    params = domains.sample(key, robot, domains.to_params(source), domains.Randomization(),
-                            num_domains)
-    unauthorized = [domains.from_params(robot, jax.tree.map(lambda x: x[i], params))
-                    for i in range(num_domains)]
-    return batched.make_mixed_env(source, unauthorized, num_envs // 2,
-                                  num_envs // 2 // num_domains)
+    return batched.make_mixed_env(source, sample_domains(robot, num_domains, key),
+                                  num_envs // 2, num_envs // 2 // num_domains)
 
 
 def measure(env: batched.BatchedEnv, steps: int, repeats: int) -> dict:

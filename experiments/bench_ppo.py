@@ -35,13 +35,17 @@ import bench_env  # noqa: E402
 import common  # noqa: E402
 from tcrl_jax import loop, sharding  # noqa: E402
 from tcrl_jax.agents.ppo import PPO, PPOConfig  # noqa: E402
-from tcrl_jax.envs import batched, domains  # noqa: E402
+from tcrl_jax.envs import batched, domains, registry  # noqa: E402
 
 
 def time_ours(robot: str, num_envs: int, config: PPOConfig, num_runs: int, collects: int,
-              calls: int, batching: str | None = None) -> dict:
-    env = batched.make_env([domains.Domain(robot)], num_envs)
-    ppo = PPO(config, env.observation_size, env.action_size, env.num_envs)
+              calls: int, batching: str | None = None, env=None) -> dict:
+    """`num_runs` PPO runs of `num_envs` environments each in one program; `env` (a
+    `loop.PerSeed` with a leading axis of `num_runs`) gives each run its own domains,
+    by default they all share the source domain."""
+    env = env or batched.make_env([domains.Domain(robot)], num_envs)
+    sizes = registry.make_brax_env(robot)
+    ppo = PPO(config, sizes.observation_size, sizes.action_size, num_envs)
     keys, _ = loop.keys_for_seeds(0, num_runs)
     start = time.perf_counter()
     state = sharding.place_state(loop.init_seeds(ppo, env, keys, None, batching),

@@ -13,8 +13,9 @@ peak memory after a size is that size's peak):
 - tcrl: the TCRL training step on the same number of environments (half source, half
   8 unauthorized domains), as many gradient steps and samples (`tcrl_fast_config`).
 - brax: `brax.training.agents.ppo.train` on the same MJX environment, same batch.
-- vmapped: `--runs` paper-sized PPO runs (64 envs each, Tianshou settings) vmapped in
-  one program: how seeds, screening candidates and transfer targets fill a device.
+- vmapped: `--runs` paper-sized PPO runs (32 envs each, Tianshou settings), each on
+  its own sampled domain, vmapped in one program: the screening sweep's and the
+  transfer attack's layout (loop.PerSeed), and how the paper's sizes fill a device.
 - paper: seconds per iteration at the paper's sizes: PPO on 32 envs x 64 steps,
   TCRL on 32 + 32 envs x 64 steps, and PPO on 64 envs x 64 steps (TCRL's env count
   and rollout length).
@@ -40,7 +41,9 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import bench_env  # noqa: E402
 import bench_ppo  # noqa: E402
 import common  # noqa: E402
+from tcrl_jax import loop  # noqa: E402
 from tcrl_jax.agents.ppo import PPOConfig  # noqa: E402
+from tcrl_jax.envs import batched  # noqa: E402
 
 PARTS = ("raw", "ppo", "tcrl", "brax", "vmapped", "paper")
 SWEPT = ("raw", "ppo", "tcrl", "brax")  # measured at every --envs size
@@ -65,7 +68,9 @@ def measure(part: str, robot: str, size: int, calls: int) -> dict:
     if part == "brax":
         return bench_ppo.time_brax(robot, size)
     if part == "vmapped":
-        return bench_ppo.time_ours(robot, 64, PPOConfig(), size, 4, calls)
+        candidates = bench_env.sample_domains(robot, size, jax.random.key(1))
+        env = loop.PerSeed.split(batched.make_env(candidates, 32), 32)
+        return bench_ppo.time_ours(robot, 32, PPOConfig(), size, 4, calls, env=env)
     raise ValueError(f"unknown part {part!r}")
 
 
@@ -144,7 +149,7 @@ def plot(result: dict, path: pathlib.Path) -> None:
     rows = parts.get("vmapped", [])
     if rows:
         axes[2].plot([r["runs"] for r in rows], [r["env_steps_per_s"] for r in rows], "o-",
-                     label="PPO, 64 envs per run")
+                     label="PPO, 32 envs per run, a domain each")
     titles = ("training env steps/s", "peak device memory (GiB)",
               "paper-sized runs vmapped: env steps/s")
     for ax, title, xlabel in zip(axes, titles, ("environments", "environments", "runs")):
