@@ -45,8 +45,13 @@ def _spec(axis: int | None) -> PartitionSpec:
 
 
 def place_state(state, mesh: Mesh):
-    """`state` on `mesh`: per-environment fields split, everything else replicated."""
+    """`state` on `mesh`: per-environment fields split, everything else replicated.
+    On a one-device mesh the state is returned as it is: it already lives on that
+    device, and XLA's CPU compiler crashed (segfault, in 2 of 2 full test runs) when one
+    jitted program was compiled for both placements of the same arrays."""
     n = mesh.devices.size
+    if n == 1 and set(mesh.devices.flat) >= _devices(state):
+        return state
 
     def split(x):
         return jax.device_put(x, NamedSharding(mesh, _spec(split_axis(x.shape, n))))
@@ -57,6 +62,10 @@ def place_state(state, mesh: Mesh):
         fields["reward_scaler"] = placed.reward_scaler.replace(
             returns=split(state.reward_scaler.returns))
     return placed.replace(**fields)
+
+
+def _devices(tree) -> set:
+    return set().union(*(x.devices() for x in jax.tree.leaves(tree) if hasattr(x, "devices")))
 
 
 def describe(state, mesh: Mesh) -> str:
