@@ -49,6 +49,9 @@ def test_preset_applies_first_then_overrides_win():
     (["steps_per_log=3000"], "steps_per_log=3000 must be a positive multiple"),
     (["resume=/nonexistent/run"], "resume=/nonexistent/run: no such run folder"),
     (["resume=/tmp", "seed=1"], "takes no other keys"),
+    (["stage=report"], "stage=report runs one stage of an existing run: give resume="),
+    (["transfer.num_unauthorized_domains=5"], "must be >= 1 and divide env.num_source_envs=32"),
+    (["transfer.eval_domains=40"], "transfer.eval_domains=40 must be in \\[1, "),
     (["init_from=/nonexistent/run"], "no checkpoint found at /nonexistent/run"),
 ])
 def test_bad_input_is_refused_naming_what_is_allowed(args, message):
