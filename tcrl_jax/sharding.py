@@ -47,8 +47,8 @@ def _spec(axis: int | None) -> PartitionSpec:
 def place_state(state, mesh: Mesh):
     """`state` on `mesh`: per-environment fields split, everything else replicated.
     On a one-device mesh the state is returned as it is: it already lives on that
-    device, and XLA's CPU compiler crashed (segfault, in 2 of 2 full test runs) when one
-    jitted program was compiled for both placements of the same arrays."""
+    device, and re-placing it would only make code that calls the jitted functions
+    directly (tests, benchmarks) compile a second variant of each program."""
     n = mesh.devices.size
     if n == 1 and set(mesh.devices.flat) >= _devices(state):
         return state
