@@ -17,6 +17,19 @@ def write_json(path: pathlib.Path, payload) -> None:
     tmp.replace(path)
 
 
+def record_or_check_json(path: pathlib.Path, payload, error: type[Exception],
+                         what: str) -> None:
+    """Write `payload` (atomically), or, when `path` exists, raise `error` unless it
+    holds the same: a resumed run must go on with what it started with (`what`)."""
+    if path.exists():
+        if json.loads(path.read_text()) != payload:
+            raise error(f"{path}: the {what} drawn now differ from those this run trained on "
+                        "(another seed or domains.* setting?)")
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, payload)
+
+
 def write_npz(path: pathlib.Path, **arrays) -> None:
     """Write arrays to a .npz file atomically."""
     import numpy as np

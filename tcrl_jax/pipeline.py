@@ -166,7 +166,8 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
 
 
 # Env steps per second of the paper-sized PPO on a 2-core CPU without an accelerator
-# (hopper, 64 envs: experiments/results/bench_throughput_hopper_cpu.json).
+# (hopper, 64 envs: 5,865 in the vmapped part of
+# experiments/results/bench_throughput_hopper_cputest.json, working tree of 57805e9).
 CPU_ENV_STEPS_PER_S = 5000
 
 

@@ -30,9 +30,10 @@ from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
 from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
-from tcrl_jax.logging import write_json
+from tcrl_jax.logging import record_or_check_json, write_json
 
 ARTIFACT = "domains.json"
+CANDIDATES = "candidates.json"  # each round's, checked when a round resumes
 
 
 class ScreeningError(RuntimeError):
@@ -149,7 +150,8 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
         for round_index in range(settings.max_rounds):
             candidates = sample_candidates(config, round_index)
             round_dir = stage_dir / f"round{round_index}"
-            _record_candidates(round_dir, candidates)
+            record_or_check_json(round_dir / CANDIDATES, [d.to_json() for d in candidates],
+                                 ScreeningError, "candidates")
             key = jax.random.fold_in(jax.random.key(config.seed + 6), round_index)
             picks = np.asarray(jax.random.randint(jax.random.fold_in(key, 0),
                                                   (len(candidates),), 0, config.seeds))
@@ -180,22 +182,6 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
             "or raise randomization.threshold_fraction")
     return artifact
 
-
-CANDIDATES = "candidates.json"
-
-
-def _record_candidates(round_dir: pathlib.Path, candidates) -> None:
-    """Write the round's candidates, or check them against those a resumed round
-    trained on."""
-    path = round_dir / CANDIDATES
-    listed = [d.to_json() for d in candidates]
-    if path.exists():
-        if json.loads(path.read_text()) != listed:
-            raise ScreeningError(f"{path}: the candidates sampled now differ from those this "
-                                 "round trained on (another seed or randomization setting?)")
-        return
-    round_dir.mkdir(parents=True, exist_ok=True)
-    write_json(path, listed)
 
 
 def _sizes(config: config_lib.Config) -> tuple[int, int]:

@@ -71,10 +71,10 @@ def _devices(tree) -> set:
 def describe(state, mesh: Mesh) -> str:
     """How `state`'s environments are laid out, for the run's log."""
     n = mesh.devices.size
-    shape = jax.tree.leaves(state.env_state)[0].shape
-    axis = split_axis(shape, n) if n > 1 else None
     if n == 1:
         return f"1 {mesh.devices.flat[0].platform} device"
+    shape = jax.tree.leaves(state.env_state)[0].shape
+    axis = split_axis(shape, n)
     if axis is None:
         return f"{n} devices, state replicated ({shape[0]} seeds x {shape[1]} envs divide by neither)"
     what = "environments" if axis == 1 else "seeds"

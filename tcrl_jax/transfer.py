@@ -14,7 +14,6 @@ seed s, starting from seed s of its starting point.
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 
 import jax
@@ -25,7 +24,7 @@ from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
 from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
-from tcrl_jax.logging import write_json
+from tcrl_jax.logging import record_or_check_json
 
 STARTS = ("ppo", "tcrl", "scratch")  # Table 1: PPO source, TCRL, PPO_Random
 GROUPS = ("authorized", "unauthorized")
@@ -38,18 +37,6 @@ def target_domains(config: config_lib.Config) -> dict[str, list[domains_lib.Doma
     return {"authorized": [config.authorized_domain()],
             "unauthorized": randomization.sample_domains(
                 config, key, config.transfer.num_unauthorized_domains)}
-
-
-def _record_targets(path: pathlib.Path, targets: dict) -> None:
-    """Write the targets, or check a resumed run against those it trained on."""
-    listed = {group: [d.to_json() for d in found] for group, found in targets.items()}
-    if path.exists():
-        if json.loads(path.read_text()) != listed:
-            raise ValueError(f"{path}: the target domains drawn now differ from those this "
-                             "run fine-tuned on (another seed or domains.* setting?)")
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, listed)
 
 
 def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, loop.PerSeed]:
@@ -86,7 +73,9 @@ def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO
 def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """Fine-tune each start on both target groups; returns every stage summary."""
     targets = target_domains(config)
-    _record_targets(run_dir / "transfer" / TARGETS, targets)
+    record_or_check_json(run_dir / "transfer" / TARGETS,
+                         {group: [d.to_json() for d in found] for group, found in targets.items()},
+                         ValueError, "target domains")
     env, eval_env = agent_envs(config, targets)
     ppo_config = dataclasses.replace(config.ppo,
                                      total_env_steps=config.transfer.budget(config.ppo))
