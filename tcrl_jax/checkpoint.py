@@ -21,6 +21,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from tcrl_jax.logging import write_json
+
 META = "meta.json"
 
 
@@ -58,7 +60,11 @@ def _to_storable(tree) -> dict[str, Any]:
 
 
 def _storable_target(template) -> dict[str, jax.ShapeDtypeStruct]:
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+    """What orbax reads into: whole arrays on this process's first device, whatever
+    devices (and processes) wrote them, so that a checkpoint of a run sharded over
+    several devices loads on one (and every process of a job reads it whole)."""
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
                         jax.eval_shape(_to_storable, template))
 
 
@@ -116,11 +122,8 @@ class Checkpoints:
         """Save `state` and its `policy()` at `step`, blocking until written."""
         if self._recorded is None:
             self._recorded = {"state": _shapes(state), "policy": _shapes(state.policy())}
-            meta_path = self.directory / META
-            tmp = meta_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps({**dataclasses.asdict(self.meta),
-                                       "shapes": self._recorded}) + "\n")
-            tmp.replace(meta_path)
+            write_json(self.directory / META, {**dataclasses.asdict(self.meta),
+                                               "shapes": self._recorded})
         self._manager.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(_to_storable(state)),
             policy=ocp.args.StandardSave(_to_storable(state.policy()))))

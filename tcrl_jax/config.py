@@ -122,6 +122,42 @@ class MazeConfig:
     dataset_epsilon: float = 0.3
 
 
+@dataclasses.dataclass
+class DistributedConfig:
+    """One run over several processes (one per host, `jax.distributed`): every process
+    starts the same command with its own `process_id`; the mesh then spans all their
+    devices and process 0 writes the run folder, which must be on a file system they
+    share. How a process is launched, not what the run is: not saved in config.json,
+    and given again (with resume=) on every start."""
+
+    # "": one process. "auto": jax's cluster detection (SLURM, Open MPI, TPU pods)
+    # finds the address, count and rank. Else process 0's HOST:PORT.
+    coordinator: str = ""
+    num_processes: int = 1
+    process_id: int = 0
+
+    def validate(self) -> None:
+        if self.coordinator in ("", "auto"):
+            if (self.num_processes, self.process_id) != (1, 0):
+                what = "one process" if not self.coordinator else "found by jax"
+                raise ConfigError(
+                    f"distributed.num_processes={self.num_processes}, distributed.process_id="
+                    f"{self.process_id} with distributed.coordinator={self.coordinator!r} "
+                    f"({what}): give distributed.coordinator=HOST:PORT (process 0's address) "
+                    "to set them")
+            return
+        host, _, port = self.coordinator.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ConfigError(f"distributed.coordinator={self.coordinator!r}: expected HOST:PORT "
+                              "(a port in 1-65535), 'auto' or '' (one process)")
+        if self.num_processes < 1:
+            raise ConfigError(f"distributed.num_processes={self.num_processes} must be >= 1")
+        if not 0 <= self.process_id < self.num_processes:
+            raise ConfigError(f"distributed.process_id={self.process_id} must be in 0 .. "
+                              f"{self.num_processes - 1} (distributed.num_processes="
+                              f"{self.num_processes})")
+
+
 ALGOS = ("ppo", "tcrl")
 MAZE = "maze"
 ENVIRONMENTS = (*registry.ROBOTS, MAZE)
@@ -173,6 +209,7 @@ class Config:
     # env=maze only: DQN replaces PPO.
     dqn: DQNConfig = dataclasses.field(default_factory=DQNConfig)
     maze: MazeConfig = dataclasses.field(default_factory=MazeConfig)
+    distributed: DistributedConfig = dataclasses.field(default_factory=DistributedConfig)
 
     def source_domain(self) -> domains_lib.Domain:
         return domains_lib.Domain.parse(self.env.name, self.domains.source)
@@ -204,6 +241,7 @@ class Config:
         if self.stage and not self.resume:
             raise ConfigError(f"stage={self.stage} runs one stage of an existing run: give "
                               "resume=<run folder> too")
+        self.distributed.validate()
         if self.env.name == MAZE:
             self._check_maze()
             return self
@@ -489,12 +527,17 @@ def parse_overrides(args: Sequence[str]) -> Config:
         pairs.append((key.strip(), value.strip()))
     resumes = [value for key, value in pairs if key == "resume"]
     if resumes:
-        others = [key for key, _ in pairs if key not in ("resume", "stage")]
+        launch = [(key, value) for key, value in pairs if key.startswith("distributed.")]
+        others = [key for key, _ in pairs
+                  if key not in ("resume", "stage") and not key.startswith("distributed.")]
         if others:
             raise ConfigError(f"resume=DIR continues a run with its saved configuration; it "
-                              f"takes no other keys but stage= (got {others})")
+                              f"takes no other keys but stage= and distributed.* (got {others})")
         stages = [value for key, value in pairs if key == "stage"]
-        return load_run_config(resumes[-1], stages[-1] if stages else "")
+        config = load_run_config(resumes[-1], stages[-1] if stages else "")
+        for key, value in launch:
+            _set(config, key, value)
+        return config.validate()
     config = Config()
     presets = [value for key, value in pairs if key == "preset"]
     if not presets and (("env", MAZE) in pairs or ("env.name", MAZE) in pairs):
@@ -512,7 +555,11 @@ def parse_overrides(args: Sequence[str]) -> Config:
 
 
 def to_dict(config: Config) -> dict:
-    return dataclasses.asdict(config)
+    """The run's configuration, as config.json stores it (without the launch settings,
+    `distributed.*`)."""
+    raw = dataclasses.asdict(config)
+    raw.pop("distributed")
+    return raw
 
 
 def from_dict(raw: dict) -> Config:

@@ -1,4 +1,8 @@
-"""Metrics to CSV and TensorBoard, and a one-line progress display with an ETA."""
+"""Metrics to CSV and TensorBoard, and a one-line progress display with an ETA.
+
+In a multi-process job (sharding.initialize) only process 0 writes files and prints
+progress; the others run the same code and read what it wrote.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +13,13 @@ import pathlib
 import sys
 import time
 
+from tcrl_jax.sharding import is_primary
+
 
 def write_json(path: pathlib.Path, payload) -> None:
     """Write JSON atomically: a reader never sees half a file."""
+    if not is_primary():
+        return
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(payload, indent=2) + "\n")
     tmp.replace(path)
@@ -26,14 +34,17 @@ def record_or_check_json(path: pathlib.Path, payload, error: type[Exception],
             raise error(f"{path}: the {what} drawn now differ from those this run trained on "
                         "(another seed or domains.* setting?)")
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, payload)
+    if is_primary():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, payload)
 
 
 def write_npz(path: pathlib.Path, **arrays) -> None:
     """Write arrays to a .npz file atomically."""
     import numpy as np
 
+    if not is_primary():
+        return
     tmp = path.with_name("tmp-" + path.name)
     np.savez(tmp, **arrays)
     tmp.replace(path)
@@ -72,15 +83,19 @@ class MetricsLogger:
         self._path = stage_dir / "metrics.csv"
         self._fields: list[str] | None = None
         self._rows: list[dict] = []
+        self._writes = is_primary()
         if self._path.exists():
             self._fields, rows = read_metrics(self._path)
             self._rows = [row for row in rows
                           if resume_after is not None and row["env_steps"] <= resume_after]
             self._rewrite()
         self._tb = SummaryWriter(str(stage_dir / "tensorboard"),
-                                 purge_step=None if resume_after is None else resume_after + 1)
+                                 purge_step=None if resume_after is None else resume_after + 1
+                                 ) if self._writes else None
 
     def _rewrite(self) -> None:
+        if not self._writes:
+            return
         tmp = self._path.with_suffix(".csv.tmp")
         with tmp.open("w", newline="") as handle:
             if self._fields:
@@ -98,12 +113,14 @@ class MetricsLogger:
         new = self._fields is None
         if new:
             self._fields = list(rows[0])
+        self._rows += rows
+        if not self._writes:
+            return
         with self._path.open("a", newline="") as handle:
             writer = csv.DictWriter(handle, self._fields, extrasaction="ignore")
             if new:
                 writer.writeheader()
             writer.writerows(rows)
-        self._rows += rows
         for name in rows[0]:
             if name in ("env_steps", "seed"):
                 continue
@@ -114,7 +131,8 @@ class MetricsLogger:
         self._tb.flush()
 
     def close(self) -> None:
-        self._tb.close()
+        if self._tb is not None:
+            self._tb.close()
 
 
 class Progress:
@@ -122,10 +140,13 @@ class Progress:
 
     def __init__(self, stage: str, total: int, stream=sys.stderr):
         self.stage, self.total, self.stream = stage, total, stream
+        self.silent = not is_primary()
         self.start = time.perf_counter()
         self.first_step: int | None = None
 
     def update(self, step: int, episode_return: float) -> None:
+        if self.silent:
+            return
         now = time.perf_counter() - self.start
         if self.first_step is None:  # the first call includes compilation
             self.first_step, self.start = step, time.perf_counter()
@@ -139,5 +160,5 @@ class Progress:
         print(line, end=end, file=self.stream, flush=True)
 
     def close(self) -> None:
-        if self.stream.isatty():
+        if not self.silent and self.stream.isatty():
             print(file=self.stream)

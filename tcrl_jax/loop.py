@@ -2,7 +2,7 @@
 
 A stage trains `num_seeds` independent agents in one compiled program (`vmap` over
 a leading seed axis; one seed is the same program with an axis of 1), with the
-environments split over every local device (`sharding.py`). Each call
+environments split over every device of the job (`sharding.py`). Each call
 runs `collects_per_call` iterations in one `lax.scan`, then the host writes one
 metrics row per seed, evaluates when due, and checkpoints when due. A stage folder
 with a `summary.json` is finished; one with checkpoints resumes from the latest,
@@ -174,7 +174,8 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
         print(f"[{name}] resuming from the checkpoint at {resumed_at:,} env steps")
     mesh = sharding.make_mesh()
     state = sharding.place_state(state, mesh)
-    if mesh.devices.size > 1:
+    env, eval_env, eval_key = sharding.replicate((env, eval_env, eval_key), mesh)
+    if mesh.devices.size > 1 and sharding.is_primary():
         print(f"[{name}] {sharding.describe(state, mesh)}")
     logger = MetricsLogger(stage_dir, resume_after=resumed_at)
     progress = Progress(name, schedule.total_steps)
@@ -183,7 +184,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     if logger.previous_rows():
         last_return[:] = [r["episode_return"] for r in logger.previous_rows()[-num_seeds:]]
     started = time.perf_counter()
-    collects = int(np.asarray(state.collects).reshape(-1)[0])
+    collects = int(sharding.to_host(state.collects).reshape(-1)[0])
     try:
         while collects < schedule.total_collects:
             before = collects * schedule.steps_per_collect
@@ -191,10 +192,10 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             state, metrics = train_chunk(trainer, env, state, chunk)
             collects += chunk
             step = collects * schedule.steps_per_collect
-            rows = _seed_rows(jax.tree.map(np.asarray, metrics), last_return)
+            rows = _seed_rows(sharding.to_host(metrics), last_return)
             last = collects == schedule.total_collects
             if last or Schedule._crossed(schedule.eval_every, before, step):
-                result = jax.tree.map(np.asarray, evaluate_seeds(
+                result = sharding.to_host(evaluate_seeds(
                     trainer, eval_env, state.policy(), jax.random.fold_in(eval_key, step)))
                 for seed, row in enumerate(rows):
                     row.update({k: float(result[k][seed]) for k in evaluation.EVAL_KEYS})

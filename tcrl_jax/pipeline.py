@@ -23,7 +23,7 @@ import time
 import jax
 import numpy as np
 
-from tcrl_jax import checkpoint, loop, randomization
+from tcrl_jax import checkpoint, loop, randomization, sharding
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO, PPOConfig
 from tcrl_jax.envs import batched
@@ -42,15 +42,18 @@ def run_dir_for(config: config_lib.Config) -> pathlib.Path:
     if config.resume:
         run_dir = pathlib.Path(config.resume)
     else:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
+        # Every process of a multi-process job names the folder by process 0's clock.
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(sharding.agree(int(time.time()))))
         seeds = f"x{config.seeds}" if config.seeds > 1 else ""
         run_dir = (pathlib.Path(config.run_root)
                    / f"{config.env.name}-{config.algo}-seed{config.seed}{seeds}-{stamp}")
-        run_dir.mkdir(parents=True, exist_ok=False)
+        if sharding.is_primary():
+            run_dir.mkdir(parents=True, exist_ok=False)
         write_json(run_dir / config_lib.RUN_CONFIG, config_lib.to_dict(config))
     history_path = run_dir / PROVENANCE
     history = json.loads(history_path.read_text()) if history_path.exists() else []
     write_json(history_path, history + [provenance()])
+    sharding.barrier("run folder")
     return run_dir
 
 

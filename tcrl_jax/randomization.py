@@ -25,7 +25,7 @@ from typing import Any, Sequence
 import jax
 import numpy as np
 
-from tcrl_jax import checkpoint, loop
+from tcrl_jax import checkpoint, loop, sharding
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
 from tcrl_jax.envs import batched
@@ -169,7 +169,8 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
             if len(artifact["accepted"]) >= wanted:
                 break
         artifact["complete"] = len(artifact["accepted"]) >= wanted
-        _plot(stage_dir / "screening.png", curves, tau * float(r_source.mean()), threshold)
+        if sharding.is_primary():
+            _plot(stage_dir / "screening.png", curves, tau * float(r_source.mean()), threshold)
     write_json(stage_dir / ARTIFACT, artifact)
     if not artifact["complete"]:
         raise ScreeningError(

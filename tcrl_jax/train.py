@@ -12,6 +12,7 @@ algo=tcrl the MuJoCo pipeline ends with the transfer attack and the report;
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import sys
 from typing import Sequence
@@ -55,7 +56,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(config_lib.format_config(config))
     if config.dry_run:
         return 0
-    from tcrl_jax import pipeline  # heavy imports only once the config is valid
+    from tcrl_jax import sharding  # heavy imports only once the config is valid
+
+    try:  # before any other JAX call
+        sharding.initialize(**dataclasses.asdict(config.distributed))
+    except RuntimeError as error:
+        print(f"error: distributed.*: {error}", file=sys.stderr)
+        return 2
+    from tcrl_jax import pipeline
 
     if config.env.name == config_lib.MAZE:
         from tcrl_jax import maze_pipeline as pipeline_module
@@ -74,7 +82,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(notice)
     print(f"# stages: {', '.join(name for name, _ in stages)}")
     for name, run in stages:
-        summary = run(config, run_dir)
+        if name == "report" and not sharding.is_primary():
+            summary = {}  # the report reads files and computes nothing on the devices
+        else:
+            summary = run(config, run_dir)
+        sharding.barrier(f"stage {name}")  # the next stage reads what process 0 wrote
         final = summary.get("final_eval_return_deterministic")
         if final is None:
             print(f"# {name} stage done")

@@ -53,6 +53,13 @@ def test_preset_applies_first_then_overrides_win():
     (["transfer.num_unauthorized_domains=5"], "must be >= 1 and divide env.num_source_envs=32"),
     (["transfer.eval_domains=40"], "transfer.eval_domains=40 must be in \\[1, "),
     (["init_from=/nonexistent/run"], "no checkpoint found at /nonexistent/run"),
+    (["distributed.num_processes=2"], "coordinator='' \\(one process\\): give "
+     "distributed.coordinator=HOST:PORT"),
+    (["distributed.coordinator=auto", "distributed.process_id=1"], "found by jax"),
+    (["distributed.coordinator=node0"], "'node0': expected HOST:PORT"),
+    (["distributed.coordinator=node0:99999"], "a port in 1-65535"),
+    (["distributed.coordinator=node0:1234", "distributed.num_processes=2",
+      "distributed.process_id=2"], "process_id=2 must be in 0 .. 1"),
 ])
 def test_bad_input_is_refused_naming_what_is_allowed(args, message):
     with pytest.raises(config_lib.ConfigError, match=message):
@@ -91,6 +98,12 @@ def test_cli_smoke_run_writes_a_run_folder_and_resume_skips_finished_stages(tmp_
     assert train.main([f"resume={run_dir}"]) == 0
     assert "finished earlier" in capsys.readouterr().out
     assert (run_dir / "source" / "metrics.csv").read_text() == before
+    # How a process is launched is given on each start, not saved with the run.
+    assert "distributed" not in saved
+    resumed = config_lib.parse_overrides([f"resume={run_dir}", "distributed.coordinator=h:1",
+                                          "distributed.num_processes=2",
+                                          "distributed.process_id=1"])
+    assert (resumed.distributed.process_id, resumed.env.name) == (1, "hopper")
     with pytest.raises(config_lib.ConfigError, match="robot='hopper'.*robot='walker2d'"):
         config_lib.parse_overrides(["env=walker2d", f"init_from={run_dir}", "algo=ppo", "seeds=1"])
     with pytest.raises(config_lib.ConfigError, match="hidden=\\(64, 64\\).*hidden=\\(32, 32\\)"):

@@ -87,5 +87,5 @@ def test_split_axis_and_mesh_size_checks():
     assert sharding.split_axis((4, 8, 3), 4) == 1
     assert sharding.split_axis((4, 6, 3), 4) == 0
     assert sharding.split_axis((3, 6), 4) is None
-    with pytest.raises(ValueError, match="devices=99: this host has"):
+    with pytest.raises(ValueError, match="devices=99: this job has"):
         sharding.make_mesh(99)
