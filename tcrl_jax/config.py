@@ -516,6 +516,18 @@ def _set(config: Config, key: str, text: str) -> None:
     setattr(target, field_name, _coerce(key, text, kind))
 
 
+def launch_settings(args: Sequence[str]) -> DistributedConfig:
+    """The `distributed.*` settings among `args`, validated, without touching the rest
+    (which `parse_overrides` then checks)."""
+    holder = Config()
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if sep and key.strip().startswith("distributed."):
+            _set(holder, key.strip(), value.strip())
+    holder.distributed.validate()
+    return holder.distributed
+
+
 def parse_overrides(args: Sequence[str]) -> Config:
     """A validated Config from `key=value` strings (preset first, then the rest in order)."""
     pairs = []

@@ -18,6 +18,7 @@ import sys
 from typing import Sequence
 
 from tcrl_jax import config as config_lib
+from tcrl_jax import sharding
 
 USAGE = """usage: python -m tcrl_jax.train [key=value ...]
 
@@ -47,6 +48,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(usage())
         return 0
     try:
+        # Joining a multi-process job comes first: validating the rest loads the
+        # robots' models, which starts jax's backend, after which it cannot be joined.
+        sharding.initialize(**dataclasses.asdict(config_lib.launch_settings(argv)))
         config = config_lib.parse_overrides(argv)
     except config_lib.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -56,14 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(config_lib.format_config(config))
     if config.dry_run:
         return 0
-    from tcrl_jax import sharding  # heavy imports only once the config is valid
-
-    try:  # before any other JAX call
-        sharding.initialize(**dataclasses.asdict(config.distributed))
-    except RuntimeError as error:
-        print(f"error: distributed.*: {error}", file=sys.stderr)
-        return 2
-    from tcrl_jax import pipeline
+    from tcrl_jax import pipeline  # heavy imports only once the config is valid
 
     if config.env.name == config_lib.MAZE:
         from tcrl_jax import maze_pipeline as pipeline_module
