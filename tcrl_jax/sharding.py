@@ -22,6 +22,8 @@ folder, and `barrier` makes the others wait for what it wrote.
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import numpy as np
 from jax.experimental import multihost_utils
@@ -42,6 +44,22 @@ def initialize(coordinator: str, num_processes: int, process_id: int) -> None:
     else:
         jax.distributed.initialize(coordinator, num_processes=num_processes,
                                    process_id=process_id)
+
+
+@contextlib.contextmanager
+def models_on_this_process():
+    """Within it, MJX models are built on this process's first device. brax builds
+    them with `mjx.put_model`'s default device, `jax.devices()[0]`: in a
+    multi-process job process 0's, whose arrays the other processes cannot read."""
+    if jax.process_count() == 1:
+        yield
+        return
+    every_device = jax.devices
+    jax.devices = lambda backend=None: jax.local_devices(backend=backend)
+    try:
+        yield
+    finally:
+        jax.devices = every_device
 
 
 def is_primary() -> bool:

@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from tcrl_jax import sharding
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.envs import registry
 from tcrl_jax.envs.domains import Domain
@@ -66,7 +67,7 @@ def _leaves(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     """The brax System leaves of a compiled model, by path."""
     from brax.io import mjcf
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), sharding.models_on_this_process():
         warnings.simplefilter("ignore")  # brax warns on every load that it is unmaintained
         system = mjcf.load_model(model)
     flat, _ = jax.tree_util.tree_flatten_with_path(system)

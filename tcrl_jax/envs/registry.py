@@ -13,6 +13,8 @@ from typing import Mapping
 
 import mujoco
 
+from tcrl_jax import sharding
+
 
 @dataclasses.dataclass(frozen=True)
 class Robot:
@@ -89,7 +91,8 @@ def make_brax_env(name: str):
     parses and compiles the XML)."""
     from brax import envs as brax_envs  # heavy import, only when an env is built
 
-    return brax_envs.get_environment(get_robot(name).brax_name, backend="mjx")
+    with sharding.models_on_this_process():
+        return brax_envs.get_environment(get_robot(name).brax_name, backend="mjx")
 
 
 @dataclasses.dataclass(frozen=True)
