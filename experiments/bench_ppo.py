@@ -44,8 +44,7 @@ def time_ours(robot: str, num_envs: int, config: PPOConfig, num_runs: int, colle
     `loop.PerSeed` with a leading axis of `num_runs`) gives each run its own domains,
     by default they all share the source domain."""
     env = env or batched.make_env([domains.Domain(robot)], num_envs)
-    sizes = registry.make_brax_env(robot)
-    ppo = PPO(config, sizes.observation_size, sizes.action_size, num_envs)
+    ppo = PPO(config, *registry.env_sizes(robot), num_envs)
     keys, _ = loop.keys_for_seeds(0, num_runs)
     start = time.perf_counter()
     state = sharding.place_state(loop.init_seeds(ppo, env, keys, None, batching),

@@ -417,8 +417,7 @@ class Config:
             return checkpoint.CheckpointMeta(MAZE, env.observation_size, env.action_size,
                                              tuple(self.dqn.hidden), num_seeds or self.seeds,
                                              algo or self.algo)
-        env = registry.make_brax_env(self.env.name)
-        return checkpoint.CheckpointMeta(self.env.name, env.observation_size, env.action_size,
+        return checkpoint.CheckpointMeta(self.env.name, *registry.env_sizes(self.env.name),
                                          tuple(self.ppo.hidden), num_seeds or self.seeds,
                                          algo or self.algo)
 

@@ -82,11 +82,11 @@ class BatchedEnv:
 
     @property
     def observation_size(self) -> int:
-        return registry.make_brax_env(self.robot).observation_size
+        return registry.env_sizes(self.robot)[0]
 
     @property
     def action_size(self) -> int:
-        return registry.make_brax_env(self.robot).action_size
+        return registry.env_sizes(self.robot)[1]
 
     def _run(self, method: str, domain, *args):
         env = registry.make_brax_env(self.robot)

@@ -95,6 +95,15 @@ def make_brax_env(name: str):
         return brax_envs.get_environment(get_robot(name).brax_name, backend="mjx")
 
 
+@functools.lru_cache(maxsize=None)
+def env_sizes(name: str) -> tuple[int, int]:
+    """(observation size, action size) of robot `name` (brax finds them by resetting
+    the environment once, eagerly, on the model's device)."""
+    env = make_brax_env(name)
+    with sharding.models_on_this_process():
+        return env.observation_size, env.action_size
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelNames:
     """Names of the parts a domain may address, in model order.
