@@ -20,39 +20,38 @@ import textwrap
 
 import jax
 import numpy as np
-import pytest
 
 from tcrl_jax import checkpoint
 from tcrl_jax.agents.ppo import PPO, PPOConfig
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+# (seeds, environments per seed): environments split over the 4 devices; seeds split.
+LAYOUTS = [(1, 8), (4, 2)]
 
 SCRIPT = textwrap.dedent("""
     import pathlib, sys
     from tcrl_jax import sharding
-    out, collects, num_seeds, num_envs, coordinator, processes, rank = sys.argv[1:8]
+    out, collects, coordinator, processes, rank = sys.argv[1:6]
     sharding.initialize(coordinator, int(processes), int(rank))
     import jax
     from point_reach import PointReach
     from tcrl_jax import checkpoint, loop
     from tcrl_jax.agents.ppo import PPO, PPOConfig
 
-    num_seeds, num_envs = int(num_seeds), int(num_envs)
     assert jax.device_count() == (2 * int(processes) if int(processes) > 1 else 1)
-    config = PPOConfig(steps_per_collect=num_envs * 8, minibatch_size=num_envs * 2, epochs=2,
-                       hidden=(16, 16))
-    ppo = PPO(config, 2, 1, num_envs)
-    keys, eval_key = loop.keys_for_seeds(3, num_seeds)
-    schedule = loop.Schedule(int(collects), 1, config.steps_per_collect, 0,
-                             config.steps_per_collect)
-    meta = checkpoint.CheckpointMeta("point", 2, 1, (16, 16), num_seeds, "ppo")
-    loop.run_stage(pathlib.Path(out), "mp", ppo, PointReach(num_envs), PointReach(4), schedule,
-                   meta, keys, eval_key)
+    for num_seeds, num_envs in LAYOUTS:
+        config = PPOConfig(steps_per_collect=num_envs * 8, minibatch_size=num_envs * 2,
+                           epochs=2, hidden=(16, 16))
+        ppo = PPO(config, 2, 1, num_envs)
+        keys, eval_key = loop.keys_for_seeds(3, num_seeds)
+        schedule = loop.Schedule(int(collects), 1, config.steps_per_collect, 0,
+                                 config.steps_per_collect)
+        meta = checkpoint.CheckpointMeta("point", 2, 1, (16, 16), num_seeds, "ppo")
+        loop.run_stage(pathlib.Path(out) / f"{num_seeds}x{num_envs}", "mp", ppo,
+                       PointReach(num_envs), PointReach(4), schedule, meta, keys, eval_key)
 """)
 
-
-def launch(out: pathlib.Path, collects: int, num_seeds: int, num_envs: int,
-           processes: int) -> None:
+def launch(out: pathlib.Path, collects: int, processes: int) -> None:
     """Run SCRIPT as a job of `processes` processes (2 CPU devices each; one process:
     1 device) and wait."""
     devices = 2 if processes > 1 else 1
@@ -64,9 +63,9 @@ def launch(out: pathlib.Path, collects: int, num_seeds: int, num_envs: int,
         with socket.socket() as probe:  # a free port for process 0's coordinator
             probe.bind(("localhost", 0))
             coordinator = f"localhost:{probe.getsockname()[1]}"
-    jobs = [subprocess.Popen([sys.executable, "-c", SCRIPT, str(out), str(collects),
-                              str(num_seeds), str(num_envs), coordinator, str(processes),
-                              str(rank)], env=env, stdout=subprocess.PIPE,
+    script = f"LAYOUTS = {LAYOUTS!r}\n" + SCRIPT
+    jobs = [subprocess.Popen([sys.executable, "-c", script, str(out), str(collects),
+                              coordinator, str(processes), str(rank)], env=env, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True)
             for rank in range(processes)]
     for rank, job in enumerate(jobs):
@@ -85,27 +84,31 @@ def final_policy(stage_dir: pathlib.Path, num_seeds: int, num_envs: int) -> dict
     return checkpoint.load_policy(stage_dir, ppo.policy_template(), meta)
 
 
-@pytest.mark.parametrize("num_seeds,num_envs", [(1, 8), (4, 2)])
-def test_two_processes_resumed_equal_one_process(tmp_path, num_seeds, num_envs):
+def test_two_processes_resumed_equal_one_process(tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
-    launch(one, 4, num_seeds, num_envs, processes=1)
-    launch(two, 2, num_seeds, num_envs, processes=2)
-    assert json.loads((two / "summary.json").read_text())["env_steps"] == 2 * num_envs * 8
-    (two / "summary.json").unlink()  # the stage is unfinished again: resume to 4 collects
-    launch(two, 4, num_seeds, num_envs, processes=2)
+    launch(one, 4, processes=1)
+    launch(two, 2, processes=2)
+    for num_seeds, num_envs in LAYOUTS:
+        stage = two / f"{num_seeds}x{num_envs}"
+        assert json.loads((stage / "summary.json").read_text())["env_steps"] == 2 * num_envs * 8
+        (stage / "summary.json").unlink()  # unfinished again: the next job resumes it
+    launch(two, 4, processes=2)
 
-    assert not list(two.glob("*.tmp")), "a second writer left a temporary file"
-    rows_one, rows_two = metrics(one), metrics(two)
-    assert [r["env_steps"] for r in rows_two] == [r["env_steps"] for r in rows_one]
-    assert len(rows_one) == 4 * num_seeds
-    for a, b in zip(rows_one, rows_two):
-        for key in ("seed", "value_loss", "policy_objective", "episode_return"):
-            np.testing.assert_allclose(float(b[key]), float(a[key]), rtol=2e-4, atol=2e-5,
-                                       err_msg=key)
-    summary_one = json.loads((one / "summary.json").read_text())
-    summary_two = json.loads((two / "summary.json").read_text())
-    np.testing.assert_allclose(summary_two["final_eval_return_deterministic"]["per_seed"],
-                               summary_one["final_eval_return_deterministic"]["per_seed"],
-                               rtol=2e-4, atol=2e-5)
-    for a, b in zip(*(jax.tree.leaves(final_policy(d, num_seeds, num_envs)) for d in (one, two))):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=2e-4, atol=2e-5)
+    for num_seeds, num_envs in LAYOUTS:
+        stage_one, stage_two = (d / f"{num_seeds}x{num_envs}" for d in (one, two))
+        assert not list(stage_two.glob("*.tmp")), "a second writer left a temporary file"
+        rows_one, rows_two = metrics(stage_one), metrics(stage_two)
+        # One row per seed and iteration: a second process appending would double them.
+        assert [r["env_steps"] for r in rows_two] == [r["env_steps"] for r in rows_one]
+        assert len(rows_one) == 4 * num_seeds
+        for a, b in zip(rows_one, rows_two):
+            for key in ("seed", "value_loss", "policy_objective", "episode_return"):
+                np.testing.assert_allclose(float(b[key]), float(a[key]), rtol=2e-4, atol=2e-5,
+                                           err_msg=key)
+        finals = [json.loads((d / "summary.json").read_text())["final_eval_return_deterministic"]
+                  ["per_seed"] for d in (stage_one, stage_two)]
+        np.testing.assert_allclose(finals[1], finals[0], rtol=2e-4, atol=2e-5)
+        policies = [jax.tree.leaves(final_policy(d, num_seeds, num_envs))
+                    for d in (stage_one, stage_two)]
+        for a, b in zip(*policies):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=2e-4, atol=2e-5)
