@@ -17,6 +17,7 @@ e.g. `--set tcrl.use_mmd=false`.
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import shutil
 import subprocess
@@ -55,6 +56,36 @@ def collect(run_dir: pathlib.Path, name: str) -> pathlib.Path:
     return out
 
 
+def advance(name: str, env: str, overrides: list[str], budget_s: float,
+            tar: str = "") -> bool:
+    """Start or resume run `name` for at most `budget_s` seconds; collect its report
+    once written; pack its folder into `tar` if given. True once the report exists."""
+    run_dir = run_folder(name)
+    if run_dir is None:
+        command = [f"env={env}", f"run_root={RUNS / name}", *overrides]
+    else:
+        saved = json.loads((run_dir / "config.json").read_text())
+        if saved["env"]["name"] != env:
+            raise SystemExit(f"{run_dir} is a run of env={saved['env']['name']}, not {env}")
+        command = [f"resume={run_dir}"]  # its saved configuration holds the overrides
+    print("# python -m tcrl_jax.train " + " ".join(command), flush=True)
+    try:
+        status = subprocess.run([sys.executable, "-m", "tcrl_jax.train", *command],
+                                cwd=ROOT, timeout=budget_s).returncode
+        print(f"# train exited with status {status}")
+    except subprocess.TimeoutExpired:
+        print(f"# stopped after the budget of {budget_s:.0f} s; run again to resume")
+    run_dir = run_folder(name)
+    finished = run_dir is not None and (run_dir / "report.md").exists()
+    if finished:
+        print(f"# report collected in {collect(run_dir, name)}")
+    if tar and run_dir is not None:
+        with tarfile.open(tar, "w:gz") as packed:
+            packed.add(run_dir, arcname=run_dir.name)
+        print(f"# run folder packed into {tar}")
+    return finished
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--name", required=True)
@@ -63,28 +94,10 @@ def main() -> None:
     parser.add_argument("--budget-s", type=float, default=540)
     parser.add_argument("--tar", default="", help="pack the run folder into this .tgz")
     args = parser.parse_args()
-    run_dir = run_folder(args.name)
-    if run_dir is None:
-        command = [f"env={args.env}", f"run_root={RUNS / args.name}", *args.set]
-    else:
-        if args.set:
-            raise SystemExit(f"{run_dir} exists: it resumes with its saved configuration, "
-                             f"so --set {args.set} would be ignored")
-        command = [f"resume={run_dir}"]
-    print("# python -m tcrl_jax.train " + " ".join(command), flush=True)
-    try:
-        status = subprocess.run([sys.executable, "-m", "tcrl_jax.train", *command],
-                                cwd=ROOT, timeout=args.budget_s).returncode
-        print(f"# train exited with status {status}")
-    except subprocess.TimeoutExpired:
-        print(f"# stopped after the budget of {args.budget_s:.0f} s; run again to resume")
-    run_dir = run_folder(args.name)
-    if run_dir is not None and (run_dir / "report.md").exists():
-        print(f"# report collected in {collect(run_dir, args.name)}")
-    if args.tar and run_dir is not None:
-        with tarfile.open(args.tar, "w:gz") as tar:
-            tar.add(run_dir, arcname=run_dir.name)
-        print(f"# run folder packed into {args.tar}")
+    if args.set and run_folder(args.name) is not None:
+        raise SystemExit(f"{run_folder(args.name)} exists: it resumes with its saved "
+                         f"configuration, so --set {args.set} would be ignored")
+    advance(args.name, args.env, args.set, args.budget_s, args.tar)
 
 
 if __name__ == "__main__":

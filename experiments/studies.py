@@ -1,0 +1,247 @@
+"""The paper's MuJoCo experiments as named studies of whole-pipeline runs, and their tables.
+
+    python experiments/studies.py list [STUDY]
+    python experiments/studies.py run STUDY [--budget-s 540] [--tar-dir DIR]
+    python experiments/studies.py table STUDY [--results experiments/results]
+
+A study is a list of runs, each one `experiments/pipeline_run.py` run
+(experiments/runs/<name>/, its report collected in experiments/results/<name>/):
+- table1: halfcheetah, hopper and ant with the defaults (Table 1, Fig. 6, Fig. 7);
+- table3: halfcheetah without the environment filtering, and without the MMD term;
+- table4: the randomization ranges' perturbation δ halved and quartered;
+- table5: T_threshold at 0.8 and 1.2 times its default;
+- table6: η at 1e-5 and 5e-5; table7: λ at 1e-2 and 1e-4;
+- f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5).
+Each variant differs from the defaults only by its overrides, so the default
+halfcheetah run (table1_halfcheetah) is every table's reference column.
+
+`run` advances the study's unfinished runs in order within `--budget-s` (one device
+call; a stopped run resumes next time; `--tar-dir` packs each run folder it touched, to
+carry back). `table` writes results/study_<STUDY>.json and .md: our final returns and
+ratios beside the paper's, runs without a report marked missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import pipeline_run  # noqa: E402
+from tcrl_jax.config import DomainConfig, RandomizationConfig  # noqa: E402
+from tcrl_jax.tcrl.trainer import TCRLConfig  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    name: str
+    env: str
+    overrides: tuple[str, ...] = ()
+    # The paper's numbers for this variant: any of ppo_random, tcrl_authorized,
+    # tcrl_unauthorized, ppo_unauthorized (final returns), and their ratios.
+    paper: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    title: str
+    runs: tuple[Run, ...]
+
+
+def perturbation_overrides(divisor: float) -> tuple[str, ...]:
+    """The randomization ranges with δ divided by `divisor`: each scale s becomes
+    1 + (s - 1) / divisor and the size change size_delta / divisor."""
+    defaults = DomainConfig()
+    scales = ("mass_scale", "inertia_scale", "friction_scale", "damping_scale")
+    return (*(f"domains.{k}={1 + (getattr(defaults, k) - 1) / divisor:g}" for k in scales),
+            f"domains.size_delta={defaults.size_delta / divisor:g}")
+
+
+def _table1_paper(random: float, auth: float, auth_ratio: float, unauth: float,
+                  unauth_ratio: float) -> dict:
+    return {"ppo_random": random, "tcrl_authorized": auth, "tcrl_authorized_ratio": auth_ratio,
+            "tcrl_unauthorized": unauth, "tcrl_unauthorized_ratio": unauth_ratio}
+
+
+# The paper's Table 1 (final returns and ratios to PPO_Random).
+CHEETAH = Run("table1_halfcheetah", "halfcheetah",
+              paper=_table1_paper(4123.66, 4207.33, 1.0203, 2516.65, 0.6103))
+TABLE1 = (CHEETAH,
+          Run("table1_hopper", "hopper",
+              paper=_table1_paper(2057.22, 2075.46, 1.0089, 1028.16, 0.4998)),
+          Run("table1_ant", "ant", paper=_table1_paper(2598.95, 2427.83, 0.9342, 1043.02, 0.4013)))
+PAPER_MEAN_RATIOS = {"tcrl_authorized_ratio": 0.9878, "tcrl_unauthorized_ratio": 0.5038}
+
+
+def _cheetah(name: str, overrides: tuple[str, ...], **paper) -> Run:
+    return Run(name, "halfcheetah", overrides, paper)
+
+
+def _reference(**paper) -> Run:
+    """The default halfcheetah run, with the paper's numbers of that table's column."""
+    return dataclasses.replace(CHEETAH, paper=paper)
+
+
+_THRESHOLD = RandomizationConfig().threshold_fraction
+STUDIES = {
+    "table1": Study("Table 1: transfer on three robots", TABLE1),
+    "table3": Study("Table 3: ablations (halfcheetah)", (
+        _cheetah("table3_no_filter", ("randomization.filter=false",),
+                 tcrl_unauthorized=1918, tcrl_authorized=3098),
+        _cheetah("table3_no_mmd", ("tcrl.use_mmd=false",),
+                 tcrl_unauthorized=3012, tcrl_authorized=3985),
+        _reference(tcrl_unauthorized=2516, tcrl_authorized=4207))),
+    "table4": Study("Table 4: perturbation δ (halfcheetah)", (
+        _reference(tcrl_unauthorized=2516, ppo_unauthorized=4115),
+        _cheetah("table4_delta_half", perturbation_overrides(2), tcrl_unauthorized=2558),
+        _cheetah("table4_delta_quarter", perturbation_overrides(4), tcrl_unauthorized=2617))),
+    "table5": Study("Table 5: quick-transfer threshold T_threshold (halfcheetah)", (
+        _cheetah("table5_threshold_0.8",
+                 (f"randomization.threshold_fraction={0.8 * _THRESHOLD:g}",),
+                 tcrl_unauthorized=2461, tcrl_authorized=4195),
+        _reference(tcrl_unauthorized=2516, tcrl_authorized=4207),
+        _cheetah("table5_threshold_1.2",
+                 (f"randomization.threshold_fraction={1.2 * _THRESHOLD:g}",),
+                 tcrl_unauthorized=2671, tcrl_authorized=4015))),
+    "table6": Study(f"Table 6: MMD weight η (default {TCRLConfig().eta:g}; halfcheetah)", (
+        _cheetah("table6_eta_1e-5", ("tcrl.eta=1e-5",),
+                 tcrl_unauthorized=2608, tcrl_authorized=4224),
+        _reference(tcrl_unauthorized=2516, tcrl_authorized=4207),
+        _cheetah("table6_eta_5e-5", ("tcrl.eta=5e-5",),
+                 tcrl_unauthorized=2497, tcrl_authorized=4195))),
+    "table7": Study(f"Table 7: KL weight λ (default {TCRLConfig().lam:g}; halfcheetah)", (
+        _cheetah("table7_lambda_1e-2", ("tcrl.lam=1e-2",),
+                 tcrl_unauthorized=2647, tcrl_authorized=3872),
+        _reference(tcrl_unauthorized=2516, tcrl_authorized=4207),
+        _cheetah("table7_lambda_1e-4", ("tcrl.lam=1e-4",),
+                 tcrl_unauthorized=2623, tcrl_authorized=4007))),
+    "f5": Study("Appendix F.5: three more robots", tuple(
+        Run(f"f5_{robot}", robot) for robot in ("walker2d", "inverted_double_pendulum",
+                                                "humanoid"))),
+}
+
+
+def ours(run: Run, results: pathlib.Path) -> dict | None:
+    """Our numbers for `run` from its collected report/transfer.json; None if missing."""
+    path = results / run.name / "report" / "transfer.json"
+    if not path.exists():
+        return None
+    raw = json.loads(path.read_text())
+    final, ratios = raw["final_return"], raw["ratios_final"]
+    return {"ppo_random": ratios["ppo_random"],
+            "tcrl_authorized": final["tcrl"]["authorized"],
+            "tcrl_unauthorized": final["tcrl"]["unauthorized"],
+            "ppo_unauthorized": final["ppo"]["unauthorized"],
+            "tcrl_authorized_ratio": ratios["tcrl_authorized_ratio"],
+            "tcrl_unauthorized_ratio": ratios["tcrl_unauthorized_ratio"],
+            "ppo_unauthorized_ratio": ratios["ppo_unauthorized_ratio"],
+            "source_tcrl_over_ppo": raw["source_return"]["tcrl"] / raw["source_return"]["ppo"],
+            "seeds": raw["seeds"], "commit": raw["provenance"].get("commit"),
+            "device": raw["provenance"].get("device"), "date": raw["provenance"].get("date")}
+
+
+def table(study_name: str, results: pathlib.Path) -> dict:
+    """The study's rows (ours and the paper's), and, for Table 1, the mean ratios and
+    the issue's goals; writes results/study_<name>.json and .md."""
+    study = STUDIES[study_name]
+    rows = [{"run": run.name, "env": run.env, "overrides": list(run.overrides),
+             "paper": run.paper, "ours": ours(run, results)} for run in study.runs]
+    out: dict = {"study": study_name, "title": study.title, "rows": rows,
+                 "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    measured = [r["ours"] for r in rows if r["ours"] is not None]
+    if study_name == "table1" and len(measured) == len(rows):
+        mean = {k: sum(m[k] for m in measured) / len(measured)
+                for k in ("tcrl_authorized_ratio", "tcrl_unauthorized_ratio",
+                          "source_tcrl_over_ppo")}
+        out["mean"] = {"ours": mean, "paper": PAPER_MEAN_RATIOS}
+        out["goals"] = {
+            "authorized_ratio_at_least_paper": mean["tcrl_authorized_ratio"] >= 0.9878,
+            "unauthorized_ratio_at_most_paper": mean["tcrl_unauthorized_ratio"] <= 0.5038,
+            "source_within_5_percent_of_ppo": mean["source_tcrl_over_ppo"] >= 0.95}
+    (results / f"study_{study_name}.json").write_text(json.dumps(out, indent=2) + "\n")
+    (results / f"study_{study_name}.md").write_text(markdown(out) + "\n")
+    return out
+
+
+def _cell(value, ratio: bool = False) -> str:
+    if value is None:
+        return "–"
+    return f"{100 * value:.2f} %" if ratio else f"{value:.1f}"
+
+
+def markdown(result: dict) -> str:
+    keys = (("tcrl_authorized", False), ("tcrl_authorized_ratio", True),
+            ("tcrl_unauthorized", False), ("tcrl_unauthorized_ratio", True),
+            ("ppo_unauthorized", False))
+    lines = [f"# {result['title']}", "",
+             "Final deterministic returns of the TCRL policy fine-tuned on the authorized and "
+             "unauthorized targets (ratios to PPO_Random), ours / the paper's; `–`: not "
+             f"reported or not run yet. Written {result['written']} by "
+             f"`python experiments/studies.py table {result['study']}`.", "",
+             "| run | overrides | " + " | ".join(k for k, _ in keys)
+             + " | TCRL/PPO source | seeds, commit, device, date |",
+             "|---|---|" + "---:|" * (len(keys) + 1) + "---|"]
+    for row in result["rows"]:
+        mine, paper = row["ours"] or {}, row["paper"]
+        cells = [f"{_cell(mine.get(k), r)} / {_cell(paper.get(k), r)}" for k, r in keys]
+        where = (f"{mine['seeds']}, {mine['commit']}, {mine['device']}, {mine['date']}"
+                 if mine else "missing: not run yet")
+        lines.append(f"| {row['run']} | {' '.join(row['overrides']) or 'defaults'} | "
+                     + " | ".join(cells) + f" | {_cell(mine.get('source_tcrl_over_ppo'), True)}"
+                     f" | {where} |")
+    if "mean" in result:
+        ours_mean, paper_mean = result["mean"]["ours"], result["mean"]["paper"]
+        lines += ["", f"Mean authorized ratio {_cell(ours_mean['tcrl_authorized_ratio'], True)} "
+                  f"(paper {_cell(paper_mean['tcrl_authorized_ratio'], True)}), mean "
+                  f"unauthorized ratio {_cell(ours_mean['tcrl_unauthorized_ratio'], True)} "
+                  f"(paper {_cell(paper_mean['tcrl_unauthorized_ratio'], True)}); goals: "
+                  + ", ".join(f"{k} {'met' if v else 'missed'}"
+                              for k, v in result["goals"].items()) + "."]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("action", choices=("list", "run", "table"))
+    parser.add_argument("study", nargs="?", default="")
+    parser.add_argument("--budget-s", type=float, default=540)
+    parser.add_argument("--tar-dir", default="")
+    parser.add_argument("--results", default=str(pipeline_run.RESULTS))
+    args = parser.parse_args()
+    if args.study and args.study not in STUDIES:
+        raise SystemExit(f"unknown study {args.study!r}; allowed: {sorted(STUDIES)}")
+    if args.action != "list" and not args.study:
+        raise SystemExit(f"{args.action} needs a study; allowed: {sorted(STUDIES)}")
+    results = pathlib.Path(args.results)
+    if args.action == "list":
+        for name in [args.study] if args.study else STUDIES:
+            print(f"{name}: {STUDIES[name].title}")
+            for run in STUDIES[name].runs:
+                done = "done" if ours(run, results) else "to run"
+                sets = f" --set {' '.join(run.overrides)}" if run.overrides else ""
+                print(f"  [{done}] python experiments/pipeline_run.py --name {run.name} "
+                      f"--env {run.env}{sets}")
+    elif args.action == "run":
+        deadline = time.monotonic() + args.budget_s
+        for run in STUDIES[args.study].runs:
+            left = deadline - time.monotonic()
+            if ours(run, results) is not None:
+                continue
+            if left < 30:
+                break
+            tar = str(pathlib.Path(args.tar_dir) / f"{run.name}.tgz") if args.tar_dir else ""
+            if not pipeline_run.advance(run.name, run.env, list(run.overrides), left, tar):
+                break  # stopped by the budget: the next call resumes this run
+        print(markdown(table(args.study, results)))
+    else:
+        print(markdown(table(args.study, results)))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,70 @@
+"""experiments/studies.py: the studies' overrides are valid configurations, and the
+table puts a run's numbers beside the paper's (hand-made transfer.json files)."""
+
+import json
+import pathlib
+import sys
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+
+import studies  # noqa: E402
+from tcrl_jax import config as config_lib  # noqa: E402
+
+
+def test_every_run_of_every_study_is_a_valid_configuration():
+    names = [run.name for study in studies.STUDIES.values() for run in study.runs]
+    for study in studies.STUDIES.values():
+        for run in study.runs:
+            config_lib.parse_overrides([f"env={run.env}", *run.overrides])
+    # A name is one run: the same name in two studies must be the same run.
+    by_name = {}
+    for study in studies.STUDIES.values():
+        for run in study.runs:
+            by_name.setdefault(run.name, set()).add((run.env, run.overrides))
+    assert all(len(v) == 1 for v in by_name.values()), by_name
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3
+
+
+def test_halved_perturbation_halves_each_range():
+    overrides = dict(o.split("=") for o in studies.perturbation_overrides(2))
+    defaults = config_lib.DomainConfig()
+    assert float(overrides["domains.mass_scale"]) == pytest.approx(1 + (defaults.mass_scale - 1) / 2)
+    assert float(overrides["domains.size_delta"]) == pytest.approx(defaults.size_delta / 2)
+
+
+def _report(results: pathlib.Path, name: str, auth: float, unauth: float, scratch: dict,
+            source: dict) -> None:
+    random = 0.5 * (scratch["authorized"] + scratch["unauthorized"])
+    final = {"tcrl": {"authorized": auth, "unauthorized": unauth},
+             "ppo": {"authorized": 10.0, "unauthorized": 20.0}, "scratch": scratch}
+    ratios = {"ppo_random": random, "tcrl_authorized_ratio": auth / random,
+              "tcrl_unauthorized_ratio": unauth / random, "ppo_unauthorized_ratio": 20 / random}
+    path = results / name / "report" / "transfer.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({"final_return": final, "ratios_final": ratios,
+                                "source_return": source, "seeds": 3,
+                                "provenance": {"commit": "abc", "device": "gpu", "date": "d"}}))
+
+
+def test_table1_means_and_goals_from_hand_values(tmp_path):
+    scratch = {"authorized": 100.0, "unauthorized": 300.0}  # PPO_Random 200
+    _report(tmp_path, "table1_halfcheetah", 210, 80, scratch, {"ppo": 100, "tcrl": 97})
+    partial = studies.table("table1", tmp_path)
+    assert partial["rows"][1]["ours"] is None and "mean" not in partial
+    assert "missing: not run yet" in (tmp_path / "study_table1.md").read_text()
+    _report(tmp_path, "table1_hopper", 190, 100, scratch, {"ppo": 100, "tcrl": 96})
+    _report(tmp_path, "table1_ant", 200, 60, scratch, {"ppo": 100, "tcrl": 90})
+    result = studies.table("table1", tmp_path)
+    mean = result["mean"]["ours"]
+    assert mean["tcrl_authorized_ratio"] == pytest.approx((1.05 + 0.95 + 1.0) / 3)
+    assert mean["tcrl_unauthorized_ratio"] == pytest.approx((0.4 + 0.5 + 0.3) / 3)
+    assert mean["source_tcrl_over_ppo"] == pytest.approx((0.97 + 0.96 + 0.90) / 3)
+    assert result["goals"] == {"authorized_ratio_at_least_paper": True,
+                               "unauthorized_ratio_at_most_paper": True,
+                               "source_within_5_percent_of_ppo": False}
+    text = (tmp_path / "study_table1.md").read_text()
+    assert "105.00 % / 102.03 %" in text  # halfcheetah's authorized ratio: ours / paper's
+    assert json.loads((tmp_path / "study_table1.json").read_text())["rows"][0]["ours"][
+        "tcrl_unauthorized"] == 80
