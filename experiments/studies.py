@@ -88,6 +88,16 @@ def _reference(**paper) -> Run:
     return dataclasses.replace(CHEETAH, paper=paper)
 
 
+def _sweep(prefix: str, key: str, points) -> tuple[Run, ...]:
+    """A sensitivity table: per (label, value, the paper's unauthorized and authorized
+    returns), the run with `key=value`, or the reference run where value is None (the
+    default)."""
+    return tuple(_reference(tcrl_unauthorized=unauth, tcrl_authorized=auth) if value is None
+                 else _cheetah(f"{prefix}_{label}", (f"{key}={value}",),
+                               tcrl_unauthorized=unauth, tcrl_authorized=auth)
+                 for label, value, unauth, auth in points)
+
+
 _THRESHOLD = RandomizationConfig().threshold_fraction
 STUDIES = {
     "table1": Study("Table 1: transfer on three robots", TABLE1),
@@ -101,26 +111,18 @@ STUDIES = {
         _reference(tcrl_unauthorized=2516, ppo_unauthorized=4115),
         _cheetah("table4_delta_half", perturbation_overrides(2), tcrl_unauthorized=2558),
         _cheetah("table4_delta_quarter", perturbation_overrides(4), tcrl_unauthorized=2617))),
-    "table5": Study("Table 5: quick-transfer threshold T_threshold (halfcheetah)", (
-        _cheetah("table5_threshold_0.8",
-                 (f"randomization.threshold_fraction={0.8 * _THRESHOLD:g}",),
-                 tcrl_unauthorized=2461, tcrl_authorized=4195),
-        _reference(tcrl_unauthorized=2516, tcrl_authorized=4207),
-        _cheetah("table5_threshold_1.2",
-                 (f"randomization.threshold_fraction={1.2 * _THRESHOLD:g}",),
-                 tcrl_unauthorized=2671, tcrl_authorized=4015))),
-    "table6": Study(f"Table 6: MMD weight η (default {TCRLConfig().eta:g}; halfcheetah)", (
-        _cheetah("table6_eta_1e-5", ("tcrl.eta=1e-5",),
-                 tcrl_unauthorized=2608, tcrl_authorized=4224),
-        _reference(tcrl_unauthorized=2516, tcrl_authorized=4207),
-        _cheetah("table6_eta_5e-5", ("tcrl.eta=5e-5",),
-                 tcrl_unauthorized=2497, tcrl_authorized=4195))),
-    "table7": Study(f"Table 7: KL weight λ (default {TCRLConfig().lam:g}; halfcheetah)", (
-        _cheetah("table7_lambda_1e-2", ("tcrl.lam=1e-2",),
-                 tcrl_unauthorized=2647, tcrl_authorized=3872),
-        _reference(tcrl_unauthorized=2516, tcrl_authorized=4207),
-        _cheetah("table7_lambda_1e-4", ("tcrl.lam=1e-4",),
-                 tcrl_unauthorized=2623, tcrl_authorized=4007))),
+    "table5": Study("Table 5: quick-transfer threshold T_threshold (halfcheetah)", _sweep(
+        "table5_threshold", "randomization.threshold_fraction",
+        [("0.8", f"{0.8 * _THRESHOLD:g}", 2461, 4195), ("1", None, 2516, 4207),
+         ("1.2", f"{1.2 * _THRESHOLD:g}", 2671, 4015)])),
+    "table6": Study(f"Table 6: MMD weight η (default {TCRLConfig().eta:g}; halfcheetah)", _sweep(
+        "table6_eta", "tcrl.eta",
+        [("1e-5", "1e-5", 2608, 4224), ("3e-5", None, 2516, 4207),
+         ("5e-5", "5e-5", 2497, 4195)])),
+    "table7": Study(f"Table 7: KL weight λ (default {TCRLConfig().lam:g}; halfcheetah)", _sweep(
+        "table7_lambda", "tcrl.lam",
+        [("1e-2", "1e-2", 2647, 3872), ("1e-3", None, 2516, 4207),
+         ("1e-4", "1e-4", 2623, 4007)])),
     "f5": Study("Appendix F.5: three more robots", tuple(
         Run(f"f5_{robot}", robot) for robot in ("walker2d", "inverted_double_pendulum",
                                                 "humanoid"))),
