@@ -49,7 +49,7 @@ def collect(run_dir: pathlib.Path, name: str) -> pathlib.Path:
     shutil.copytree(run_dir / "report", out / "report")
     for path in run_dir.rglob("*"):
         if path.name in ("summary.json", "metrics.csv", "domains.json", "targets.json",
-                         "screening.png") and "checkpoints" not in path.parts:
+                         "screening.png", "shared_stages.json") and "checkpoints" not in path.parts:
             target = out / path.relative_to(run_dir)
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(path, target)

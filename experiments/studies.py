@@ -13,7 +13,10 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - table6: η at 1e-5 and 5e-5; table7: λ at 1e-2 and 1e-4;
 - f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5).
 Each variant differs from the defaults only by its overrides, so the default
-halfcheetah run (table1_halfcheetah) is every table's reference column.
+halfcheetah run (table1_halfcheetah) is every table's reference column, and a variant
+starts from a copy of the reference run's stages that its overrides do not touch
+(`shared_stages`: source, authorized and, for tcrl.* overrides, randomization; the
+copy is recorded in the run folder's shared_stages.json): run table1 first.
 
 `run` advances the study's unfinished runs in order within `--budget-s` (one device
 call; a stopped run resumes next time; `--tar-dir` packs each run folder it touched, to
@@ -27,6 +30,7 @@ import argparse
 import dataclasses
 import json
 import pathlib
+import shutil
 import sys
 import time
 
@@ -34,6 +38,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import pipeline_run  # noqa: E402
+from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.config import DomainConfig, RandomizationConfig  # noqa: E402
 from tcrl_jax.tcrl.trainer import TCRLConfig  # noqa: E402
 
@@ -127,6 +132,78 @@ STUDIES = {
         Run(f"f5_{robot}", robot) for robot in ("walker2d", "inverted_double_pendulum",
                                                 "humanoid"))),
 }
+
+
+# The MuJoCo pipeline's stages in order, and the first stage that reads each kind of
+# override the studies use: a variant can take every stage before that one from the
+# reference run (the same source policies, π_auth and D_auth; for tcrl.* also the same
+# unauthorized domains), so its column differs from the reference only downstream.
+STAGES = ("source", "authorized", "randomization", "tcrl", "transfer", "report")
+FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
+                       "domains.mass_scale": "randomization",
+                       "domains.inertia_scale": "randomization",
+                       "domains.friction_scale": "randomization",
+                       "domains.damping_scale": "randomization",
+                       "domains.size_delta": "randomization"}
+SHARED = "shared_stages.json"
+
+
+def shared_stages(run: Run) -> tuple[str, ...]:
+    """The stages `run` can take from the reference run: those before the first stage
+    that any of its overrides is read by (none for an override not listed)."""
+    if not run.overrides or run.env != CHEETAH.env:
+        return ()
+    firsts = []
+    for override in run.overrides:
+        key = override.partition("=")[0]
+        first = next((stage for prefix, stage in FIRST_STAGE_READING.items()
+                      if key == prefix or (prefix.endswith(".") and key.startswith(prefix))),
+                     None)
+        if first is None:
+            return ()
+        firsts.append(STAGES.index(first))
+    return STAGES[:min(firsts)]
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def start_from_reference(run: Run) -> pathlib.Path | None:
+    """Create `run`'s folder with the stages it shares copied from the reference run,
+    when that run has finished them; None (nothing done) otherwise. Refuses if the two
+    configurations differ anywhere but in `run`'s overrides."""
+    shared = shared_stages(run)
+    reference = pipeline_run.run_folder(CHEETAH.name)
+    if not shared or reference is None or pipeline_run.run_folder(run.name) is not None:
+        return None
+    from tcrl_jax import pipeline
+
+    if not all(pipeline.is_finished(reference, stage) for stage in shared):
+        return None
+    config = config_lib.parse_overrides([f"env={run.env}",
+                                         f"run_root={pipeline_run.RUNS / run.name}",
+                                         *run.overrides])
+    theirs = _flat(json.loads((reference / config_lib.RUN_CONFIG).read_text()))
+    mine = _flat(json.loads(json.dumps(config_lib.to_dict(config))))  # tuples as saved: lists
+    overridden = {o.partition("=")[0] for o in run.overrides} | {"run_root"}
+    differ = sorted(k for k in mine.keys() | theirs.keys()
+                    if mine.get(k) != theirs.get(k) and k not in overridden)
+    if differ:
+        raise SystemExit(f"{reference} was configured differently from {run.name} in "
+                         f"{differ}: its stages cannot be shared")
+    run_dir = pipeline.run_dir_for(config)
+    for stage in shared:
+        shutil.copytree(reference / stage, run_dir / stage)
+    (run_dir / SHARED).write_text(json.dumps({"from": str(reference), "stages": shared}) + "\n")
+    print(f"# {run.name}: stages {', '.join(shared)} copied from {reference}")
+    return run_dir
 
 
 def ours(run: Run, results: pathlib.Path) -> dict | None:
@@ -231,13 +308,15 @@ def main() -> None:
                       f"--env {run.env}{sets}")
     elif args.action == "run":
         deadline = time.monotonic() + args.budget_s
-        for run in STUDIES[args.study].runs:
+        # The reference run first: the other runs start from its stages.
+        for run in sorted(STUDIES[args.study].runs, key=lambda r: r.name != CHEETAH.name):
             left = deadline - time.monotonic()
             if ours(run, results) is not None:
                 continue
             if left < 30:
                 break
             tar = str(pathlib.Path(args.tar_dir) / f"{run.name}.tgz") if args.tar_dir else ""
+            start_from_reference(run)
             if not pipeline_run.advance(run.name, run.env, list(run.overrides), left, tar):
                 break  # stopped by the budget: the next call resumes this run
         print(markdown(table(args.study, results)))

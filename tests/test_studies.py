@@ -68,3 +68,46 @@ def test_table1_means_and_goals_from_hand_values(tmp_path):
     assert "105.00 % / 102.03 %" in text  # halfcheetah's authorized ratio: ours / paper's
     assert json.loads((tmp_path / "study_table1.json").read_text())["rows"][0]["ours"][
         "tcrl_unauthorized"] == 80
+
+
+def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
+    runs = {run.name: run for study in studies.STUDIES.values() for run in study.runs}
+    two, three = ("source", "authorized"), ("source", "authorized", "randomization")
+    assert studies.shared_stages(runs["table3_no_filter"]) == two
+    assert studies.shared_stages(runs["table3_no_mmd"]) == three
+    assert studies.shared_stages(runs["table4_delta_half"]) == two
+    assert studies.shared_stages(runs["table7_lambda_1e-2"]) == three
+    assert studies.shared_stages(runs["table1_halfcheetah"]) == ()
+    assert studies.shared_stages(runs["f5_walker2d"]) == ()
+    unknown = studies.Run("x", "halfcheetah", ("tcrl.eta=1e-5", "ppo.learning_rate=1e-4"))
+    assert studies.shared_stages(unknown) == ()  # ppo.* reaches the source stage
+
+
+def test_a_variant_starts_from_a_copy_of_the_reference_stages(tmp_path, monkeypatch):
+    from tcrl_jax import pipeline
+
+    monkeypatch.setattr(studies.pipeline_run, "RUNS", tmp_path)
+    runs = {run.name: run for study in studies.STUDIES.values() for run in study.runs}
+    variant = runs["table3_no_mmd"]
+    assert studies.start_from_reference(variant) is None  # no reference run yet
+    reference = pipeline.run_dir_for(config_lib.parse_overrides(
+        ["env=halfcheetah", f"run_root={tmp_path / 'table1_halfcheetah'}"]))
+    for stage in ("source", "authorized"):
+        (reference / stage).mkdir()
+        (reference / stage / "summary.json").write_text("{}")
+    assert studies.start_from_reference(variant) is None  # its randomization is unfinished
+    (reference / "randomization").mkdir()
+    (reference / "randomization" / "domains.json").write_text('{"complete": true}')
+    saved = json.loads((reference / "config.json").read_text())
+    (reference / "config.json").write_text(json.dumps({**saved, "seed": 5}))
+    with pytest.raises(SystemExit, match="differently from table3_no_mmd in \\['seed'\\]"):
+        studies.start_from_reference(variant)
+    (reference / "config.json").write_text(json.dumps(saved))
+    run_dir = studies.start_from_reference(variant)
+    assert sorted(p.name for p in run_dir.iterdir() if p.is_dir()) == [
+        "authorized", "randomization", "source"]
+    assert json.loads((run_dir / "config.json").read_text())["tcrl"]["use_mmd"] is False
+    assert json.loads((run_dir / studies.SHARED).read_text())["stages"] == [
+        "source", "authorized", "randomization"]
+    assert all(pipeline.is_finished(run_dir, s) for s in ("source", "authorized", "randomization"))
+    assert studies.start_from_reference(variant) is None  # started already: left as it is
