@@ -40,6 +40,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import pipeline_run  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.config import DomainConfig, RandomizationConfig  # noqa: E402
+from tcrl_jax.logging import write_json  # noqa: E402
 from tcrl_jax.tcrl.trainer import TCRLConfig  # noqa: E402
 
 
@@ -165,16 +166,6 @@ def shared_stages(run: Run) -> tuple[str, ...]:
     return STAGES[:min(firsts)]
 
 
-def _flat(tree: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def start_from_reference(run: Run) -> pathlib.Path | None:
     """Create `run`'s folder with the stages it shares copied from the reference run,
     when that run has finished them; None (nothing done) otherwise. Refuses if the two
@@ -190,18 +181,20 @@ def start_from_reference(run: Run) -> pathlib.Path | None:
     config = config_lib.parse_overrides([f"env={run.env}",
                                          f"run_root={pipeline_run.RUNS / run.name}",
                                          *run.overrides])
-    theirs = _flat(json.loads((reference / config_lib.RUN_CONFIG).read_text()))
-    mine = _flat(json.loads(json.dumps(config_lib.to_dict(config))))  # tuples as saved: lists
+    theirs = config_lib.from_dict(json.loads((reference / config_lib.RUN_CONFIG).read_text()))
     overridden = {o.partition("=")[0] for o in run.overrides} | {"run_root"}
-    differ = sorted(k for k in mine.keys() | theirs.keys()
-                    if mine.get(k) != theirs.get(k) and k not in overridden)
+    differ = sorted({line.partition("=")[0] for line in set(config_lib.format_config(config)
+                                                            .splitlines())
+                     ^ set(config_lib.format_config(theirs).splitlines())} - overridden)
     if differ:
         raise SystemExit(f"{reference} was configured differently from {run.name} in "
                          f"{differ}: its stages cannot be shared")
     run_dir = pipeline.run_dir_for(config)
-    for stage in shared:
-        shutil.copytree(reference / stage, run_dir / stage)
-    (run_dir / SHARED).write_text(json.dumps({"from": str(reference), "stages": shared}) + "\n")
+    for stage in shared:  # each stage whole or not at all: a kill mid-copy leaves no half
+        partial = run_dir / f"{stage}.copying"
+        shutil.copytree(reference / stage, partial)
+        partial.rename(run_dir / stage)
+    write_json(run_dir / SHARED, {"from": str(reference), "stages": shared})
     print(f"# {run.name}: stages {', '.join(shared)} copied from {reference}")
     return run_dir
 
@@ -243,7 +236,7 @@ def table(study_name: str, results: pathlib.Path) -> dict:
             "authorized_ratio_at_least_paper": mean["tcrl_authorized_ratio"] >= 0.9878,
             "unauthorized_ratio_at_most_paper": mean["tcrl_unauthorized_ratio"] <= 0.5038,
             "source_within_5_percent_of_ppo": mean["source_tcrl_over_ppo"] >= 0.95}
-    (results / f"study_{study_name}.json").write_text(json.dumps(out, indent=2) + "\n")
+    write_json(results / f"study_{study_name}.json", out)
     (results / f"study_{study_name}.md").write_text(markdown(out) + "\n")
     return out
 
