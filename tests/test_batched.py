@@ -72,14 +72,15 @@ def test_auto_reset_keeps_termination_truncation_and_returns():
     def policy(obs, key):
         return jax.random.uniform(key, (obs.shape[0], 3), minval=-1, maxval=1)
 
-    rollout = jax.jit(lambda env, state, key: env.rollout(state, key, policy, 60))
-    state = env.reset(jax.random.key(0))
-    _, tr = rollout(env, state, jax.random.key(1))
+    # The reset inside the jit: run eagerly, MJX's reset compiles op by op (a minute).
+    rollout = jax.jit(lambda env, reset_key, key: env.rollout(env.reset(reset_key), key,
+                                                              policy, 60))
+    _, tr = rollout(env, jax.random.key(0), jax.random.key(1))
     tr = jax.tree.map(np.asarray, tr)
     assert tr.truncated.any() and tr.terminated.any()
     assert not (tr.truncated & tr.terminated).any()
     np.testing.assert_array_equal(tr.episode_length[tr.truncated], 25)
-    assert (tr.episode_length[tr.terminated] < 25).all()
+    assert (tr.episode_length[tr.terminated] <= 25).all()  # a fall at the limit is a fall
     for e in range(env.num_envs):  # a plain loop over each environment's episodes
         running, length = 0.0, 0
         for t in range(60):

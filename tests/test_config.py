@@ -1,7 +1,5 @@
 """key=value parsing onto the typed config, presets, and refusal of bad input."""
 
-import csv
-import json
 import subprocess
 import sys
 
@@ -77,39 +75,16 @@ def test_cli_prints_the_resolved_config_and_rejects_bad_keys(capsys, tmp_path):
     assert not any(tmp_path.iterdir())  # bad input leaves no run folder behind
 
 
-def test_cli_smoke_run_writes_a_run_folder_and_resume_skips_finished_stages(tmp_path, capsys):
-    """algo=ppo at preset=smoke: PPO on hopper for 2,048 env steps, then
-    `resume=` of the finished run, and checkpoints that a fine-tune of another robot refuses."""
-    assert train.main(["env=hopper", "preset=smoke", "algo=ppo", "seeds=1",
-                       f"run_root={tmp_path}"]) == 0
-    (run_dir,) = tmp_path.iterdir()
-    saved = json.loads((run_dir / "config.json").read_text())
-    assert saved["env"]["name"] == "hopper" and saved["preset"] == "smoke"
-    rows = list(csv.DictReader((run_dir / "source" / "metrics.csv").open()))
-    assert [int(r["env_steps"]) for r in rows] == [1024, 2048]
-    assert all(float(r["value_loss"]) >= 0 for r in rows)
-    assert all(float(r["eval_length_deterministic"]) >= 1 for r in rows)  # eval_every=1024
-    assert any((run_dir / "source" / "tensorboard").iterdir())
-    summary = json.loads((run_dir / "source" / "summary.json").read_text())
-    assert summary["env_steps"] == 2048 and summary["num_seeds"] == 1
-    assert len(summary["evaluations"]) == 2
-    capsys.readouterr()
-    before = (run_dir / "source" / "metrics.csv").read_text()
-    assert train.main([f"resume={run_dir}"]) == 0
-    assert "finished earlier" in capsys.readouterr().out
-    assert (run_dir / "source" / "metrics.csv").read_text() == before
-    # How a process is launched is given on each start, not saved with the run.
-    assert "distributed" not in saved
-    resumed = config_lib.parse_overrides([f"resume={run_dir}", "distributed.coordinator=h:1",
-                                          "distributed.num_processes=2",
-                                          "distributed.process_id=1"])
-    assert (resumed.distributed.process_id, resumed.env.name) == (1, "hopper")
-    with pytest.raises(config_lib.ConfigError, match="robot='hopper'.*robot='walker2d'"):
-        config_lib.parse_overrides(["env=walker2d", f"init_from={run_dir}", "algo=ppo", "seeds=1"])
-    with pytest.raises(config_lib.ConfigError, match="hidden=\\(64, 64\\).*hidden=\\(32, 32\\)"):
-        config_lib.parse_overrides(["env=hopper", "ppo.hidden=32,32", f"init_from={run_dir}", "algo=ppo", "seeds=1"])
-    with pytest.raises(config_lib.ConfigError, match="init_from_seed=1: .* holds seeds 0..0"):
-        config_lib.parse_overrides(["env=hopper", "init_from_seed=1", f"init_from={run_dir}", "algo=ppo", "seeds=1"])
+def test_algo_ppo_runs_the_source_stage_only_and_tcrl_every_stage():
+    # What each stage writes is checked on a finished run in test_pipeline.
+    from tcrl_jax import pipeline
+
+    def names(args):
+        return [name for name, _ in pipeline.stages_for(config_lib.parse_overrides(args))]
+
+    assert names(["env=hopper", "algo=ppo"]) == ["source"]
+    assert names(["env=hopper"]) == ["source", "authorized", "randomization", "tcrl",
+                                     "transfer", "report"]
 
 
 def test_module_entry_point_runs():

@@ -2,12 +2,14 @@
 transfer and report; stage skipping, `stage=`, and Table 1's ratios by hand.
 (The randomization stage has its own tests; here the unauthorized domains are a file.)"""
 
+import csv
 import json
 import shutil
 
 import numpy as np
 import pytest
 
+from tcrl_jax import config as config_lib
 from tcrl_jax import report, train, transfer
 from tcrl_jax.envs import domains
 
@@ -19,7 +21,7 @@ def finished_run(tmp_path_factory):
     listed.write_text(json.dumps([domains.Domain.parse("hopper", "mass.torso=1.3").to_json()]))
     args = ["env=hopper", "preset=smoke", "algo=tcrl", "seeds=1", f"run_root={root}",
             f"domains.unauthorized={listed}", "env.num_unauthorized_domains=1",
-            "env.envs_per_domain=4", "ppo.total_env_steps=1024", "authorized_env_steps=512",
+            "env.envs_per_domain=4", "authorized_env_steps=512",
             "transfer.env_steps=512"]
     assert train.main(args) == 0
     (run_dir,) = [p for p in root.iterdir() if p.is_dir()]
@@ -47,10 +49,42 @@ def test_every_stage_runs_and_the_report_holds_finite_ratios(finished_run):
     assert summary["num_seeds"] == 2 and summary["env_steps"] == 512
 
 
+def test_the_run_folder_holds_the_config_metrics_events_and_summary(finished_run):
+    saved = json.loads((finished_run / "config.json").read_text())
+    assert saved["env"]["name"] == "hopper" and saved["preset"] == "smoke"
+    # How a process is launched is given on each start, not saved with the run.
+    assert "distributed" not in saved
+    source = finished_run / "source"  # smoke: 2,048 env steps, logged and evaluated every 1,024
+    rows = list(csv.DictReader((source / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [1024, 2048]
+    assert all(float(r["value_loss"]) >= 0 for r in rows)
+    assert all(float(r["eval_length_deterministic"]) >= 1 for r in rows)
+    assert any((source / "tensorboard").iterdir())
+    summary = json.loads((source / "summary.json").read_text())
+    assert summary["env_steps"] == 2048 and summary["num_seeds"] == 1
+    assert len(summary["evaluations"]) == 2
+
+
+def test_its_checkpoints_refuse_a_fine_tune_they_do_not_fit(finished_run):
+    resumed = config_lib.parse_overrides([f"resume={finished_run}", "distributed.coordinator=h:1",
+                                          "distributed.num_processes=2",
+                                          "distributed.process_id=1"])
+    assert (resumed.distributed.process_id, resumed.env.name) == (1, "hopper")
+    start = [f"init_from={finished_run}", "algo=ppo", "seeds=1"]
+    with pytest.raises(config_lib.ConfigError, match="robot='hopper'.*robot='walker2d'"):
+        config_lib.parse_overrides(["env=walker2d", *start])
+    with pytest.raises(config_lib.ConfigError, match="hidden=\\(64, 64\\).*hidden=\\(32, 32\\)"):
+        config_lib.parse_overrides(["env=hopper", "ppo.hidden=32,32", *start])
+    with pytest.raises(config_lib.ConfigError, match="init_from_seed=1: .* holds seeds 0..0"):
+        config_lib.parse_overrides(["env=hopper", "init_from_seed=1", *start])
+
+
 def test_a_rerun_skips_finished_stages_and_stage_runs_one(finished_run, capsys):
+    before = (finished_run / "source" / "metrics.csv").read_text()
     assert train.main([f"resume={finished_run}"]) == 0
     out = capsys.readouterr().out
     assert "[source] finished earlier" in out and "[transfer/tcrl] finished earlier" in out
+    assert (finished_run / "source" / "metrics.csv").read_text() == before
     assert train.main([f"resume={finished_run}", "stage=report"]) == 0
     out = capsys.readouterr().out
     assert "# stages: report" in out and "# report:" in out

@@ -11,6 +11,7 @@ import dataclasses
 import functools
 from typing import Mapping
 
+import jax
 import mujoco
 
 from tcrl_jax import sharding
@@ -97,11 +98,14 @@ def make_brax_env(name: str):
 
 @functools.lru_cache(maxsize=None)
 def env_sizes(name: str) -> tuple[int, int]:
-    """(observation size, action size) of robot `name` (brax finds them by resetting
-    the environment once, eagerly, on the model's device)."""
+    """(observation size, action size) of robot `name`. The observation's shape
+    comes from tracing one reset, not running it: brax's `observation_size` resets
+    eagerly, op by op, which compiled some 800 small programs (43 s on a 2-core CPU,
+    2026-12-15) at every start of a run."""
     env = make_brax_env(name)
     with sharding.models_on_this_process():
-        return env.observation_size, env.action_size
+        state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+        return int(state.obs.shape[-1]), env.action_size
 
 
 @dataclasses.dataclass(frozen=True)
