@@ -26,6 +26,7 @@ import numpy as np
 from flax import struct
 
 from tcrl_jax import checkpoint, evaluation, sharding
+from tcrl_jax.agents.trainer import Evaluation
 from tcrl_jax.logging import MetricsLogger, Progress, write_json
 
 SUMMARY = "summary.json"
@@ -105,11 +106,15 @@ def train_chunk(trainer, env, state, num_collects: int, batching: str | None = N
                          batching)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 4))
 def evaluate_seeds(trainer, env, policy, key, batching: str | None = None):
     """`trainer.evaluate` for every seed's policy (a state's `policy()`, leading seed axis)."""
+    return _evaluate_seeds(Evaluation(trainer), env, policy, key, batching)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _evaluate_seeds(evaluator: Evaluation, env, policy, key, batching: str | None):
     keys = jax.random.split(key, jax.tree.leaves(policy)[0].shape[0])
-    return _map_with_env(trainer.evaluate, env, (policy, keys), batching)
+    return _map_with_env(evaluator.trainer.evaluate, env, (policy, keys), batching)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))

@@ -1,6 +1,7 @@
 """The training loop: checkpoints, stop/resume equality, seeds, evaluation, fine-tune start."""
 
 import csv
+import dataclasses
 import json
 
 import jax
@@ -180,3 +181,21 @@ def test_fine_tune_starts_from_the_loaded_policy_and_rejects_other_shapes(tmp_pa
     other = PPO(PPOConfig(**{**CONFIG.__dict__, "hidden": (8, 8)}), 2, 1, ENV.num_envs)
     with pytest.raises(checkpoint.CheckpointError, match="does not fit"):
         checkpoint.load_policy(tmp_path / "source", other.policy_template())
+
+
+def test_trainers_that_evaluate_alike_share_one_compiled_evaluation():
+    first = PPO(CONFIG, 2, 1, ENV.num_envs)
+    fine_tune = PPO(dataclasses.replace(CONFIG, learning_rate=1e-4, total_env_steps=128), 2, 1,
+                    ENV.num_envs)
+    wider = PPO(dataclasses.replace(CONFIG, hidden=(8, 8)), 2, 1, ENV.num_envs)
+    assert first != fine_tune  # they train differently...
+    policy = loop.broadcast_seeds(first.init_policy(jax.random.key(0)), 1)
+    key = jax.random.key(1)
+    compiled = loop._evaluate_seeds._cache_size()
+    got = loop.evaluate_seeds(first, EVAL_ENV, policy, key)
+    again = loop.evaluate_seeds(fine_tune, EVAL_ENV, policy, key)
+    assert loop._evaluate_seeds._cache_size() == compiled + 1  # ...but evaluate alike
+    np.testing.assert_array_equal(got["eval_returns"], again["eval_returns"])
+    loop.evaluate_seeds(wider, EVAL_ENV, loop.broadcast_seeds(
+        wider.init_policy(jax.random.key(0)), 1), key)
+    assert loop._evaluate_seeds._cache_size() == compiled + 2

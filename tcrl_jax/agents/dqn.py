@@ -144,6 +144,10 @@ class DQN(Trainer):
         return (dataclasses.astuple(self.config), self.observation_size, self.num_actions,
                 self.num_envs)
 
+    def evaluation_key(self):
+        return (self.observation_size, self.num_actions, tuple(self.config.hidden),
+                self.config.epsilon_end)
+
     def init_policy(self, key: jax.Array) -> dict:
         """Fresh `{"params"}` of the Q-network."""
         return {"params": self.q_network.init(key, jnp.zeros((1, self.observation_size)))}

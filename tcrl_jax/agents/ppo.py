@@ -151,6 +151,11 @@ class PPO(Trainer):
         return (dataclasses.astuple(self.config), self.observation_size, self.action_size,
                 self.num_envs)
 
+    def evaluation_key(self):
+        config = self.config
+        return (self.observation_size, self.action_size, tuple(config.hidden),
+                config.init_log_std, config.normalize_observations)
+
     def init_policy(self, key: jax.Array) -> dict:
         """Fresh `{"params": {"actor", "critic"}, "obs_stats"}`."""
         actor_key, critic_key = jax.random.split(key)

@@ -18,9 +18,32 @@ class Trainer:
     def __hash__(self) -> int:
         return hash(self._key())
 
+    def evaluation_key(self):
+        """What `evaluate` depends on; see `Evaluation`."""
+        return self._key()
+
     def init_policy(self, key: jax.Array) -> dict:
         raise NotImplementedError
 
     def policy_template(self) -> dict:
         """The shapes of `init_policy`'s result, without computing it."""
         return jax.eval_shape(self.init_policy, jax.random.key(0))
+
+
+class Evaluation:
+    """A trainer's `evaluate` as a jit static argument. Trainers whose evaluation is
+    the same program (equal `evaluation_key()`, the same `evaluate`) compare equal here
+    though their training differs, so the source PPO, the authorized fine-tune and TCRL
+    share one compiled evaluation on environments of one shape."""
+
+    def __init__(self, trainer: Trainer):
+        self.trainer = trainer
+
+    def _key(self):
+        return type(self.trainer).evaluate, self.trainer.evaluation_key()
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Evaluation) and other._key() == self._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
