@@ -53,10 +53,12 @@ SCRIPT = textwrap.dedent("""
 
 def launch(out: pathlib.Path, collects: int, processes: int) -> None:
     """Run SCRIPT as a job of `processes` processes (2 CPU devices each; one process:
-    1 device) and wait."""
+    1 device) and wait. The resuming job loads the first one's compiled programs from
+    jax's persistent cache, beside `out`."""
     devices = 2 if processes > 1 else 1
     env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
-           "JAX_PLATFORMS": "cpu",
+           "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(out.parent / "xla_cache"),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
            "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
     coordinator = ""
     if processes > 1:
