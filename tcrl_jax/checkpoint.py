@@ -74,7 +74,10 @@ def _from_storable(stored: dict[str, Any], template):
     for i, leaf in enumerate(leaves):
         name = f"{i:05d}"
         if name in stored:
-            value = stored[name]
+            # Through the host: uncommitted like a fresh state's arrays, so that a resumed
+            # or fine-tuned stage reuses the programs compiled for fresh ones (jit
+            # compiles committed and uncommitted arguments separately).
+            value = np.asarray(stored[name])
         else:  # zero-size or key data
             value = np.zeros(jax.eval_shape(jax.random.key_data, leaf).shape
                              if _is_key(leaf) else leaf.shape, leaf.dtype)

@@ -170,6 +170,10 @@ def test_fine_tune_starts_from_the_loaded_policy_and_rejects_other_shapes(tmp_pa
     state = loop.init_seeds(ppo, ENV, keys, start)
     np.testing.assert_array_equal(state.params["actor"]["params"]["log_std"][0],
                                   policies["params"]["actor"]["params"]["log_std"][1])
+    # A loaded policy is placed as a fresh one is: it runs the same compiled program.
+    compiled = loop.init_seeds._cache_size()
+    loop.init_seeds(ppo, ENV, keys, loop.broadcast_seeds(ppo.init_policy(jax.random.key(5)), 2))
+    assert loop.init_seeds._cache_size() == compiled
     np.testing.assert_array_equal(state.obs_stats.mean[0], policies["obs_stats"].mean[1])
     with pytest.raises(checkpoint.CheckpointError, match="hidden"):
         checkpoint.load_policy(tmp_path / "source", ppo.policy_template(), meta(hidden=(8,)))

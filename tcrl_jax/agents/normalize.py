@@ -18,7 +18,7 @@ class RunningStats:
     @staticmethod
     def create(shape: tuple[int, ...] = ()) -> "RunningStats":
         # A tiny prior count keeps the first update well defined (as gym/SB3 do).
-        return RunningStats(jnp.zeros(shape), jnp.ones(shape), jnp.asarray(1e-4))
+        return RunningStats(jnp.zeros(shape), jnp.ones(shape), jnp.asarray(1e-4, jnp.float32))
 
     def update(self, batch: jax.Array) -> "RunningStats":
         """Fold in `batch`, whose leading axes are samples (all but the stat shape)."""
