@@ -191,15 +191,15 @@ def test_trainers_that_evaluate_alike_share_one_compiled_evaluation():
     first = PPO(CONFIG, 2, 1, ENV.num_envs)
     fine_tune = PPO(dataclasses.replace(CONFIG, learning_rate=1e-4, total_env_steps=128), 2, 1,
                     ENV.num_envs)
-    wider = PPO(dataclasses.replace(CONFIG, hidden=(8, 8)), 2, 1, ENV.num_envs)
+    wider = PPO(dataclasses.replace(CONFIG, hidden=(12, 12)), 2, 1, ENV.num_envs)
     assert first != fine_tune  # they train differently...
     policy = loop.broadcast_seeds(first.init_policy(jax.random.key(0)), 1)
     key = jax.random.key(1)
-    compiled = loop._evaluate_seeds._cache_size()
     got = loop.evaluate_seeds(first, EVAL_ENV, policy, key)
+    compiled = loop._evaluate_seeds._cache_size()
     again = loop.evaluate_seeds(fine_tune, EVAL_ENV, policy, key)
-    assert loop._evaluate_seeds._cache_size() == compiled + 1  # ...but evaluate alike
+    assert loop._evaluate_seeds._cache_size() == compiled  # ...but evaluate alike
     np.testing.assert_array_equal(got["eval_returns"], again["eval_returns"])
     loop.evaluate_seeds(wider, EVAL_ENV, loop.broadcast_seeds(
         wider.init_policy(jax.random.key(0)), 1), key)
-    assert loop._evaluate_seeds._cache_size() == compiled + 2
+    assert loop._evaluate_seeds._cache_size() == compiled + 1
