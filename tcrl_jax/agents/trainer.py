@@ -5,8 +5,8 @@ from __future__ import annotations
 import jax
 
 
-class Trainer:
-    """Trainers are static arguments of jitted functions: equal settings (`_key()`)
+class StaticByKey:
+    """A static argument of jitted functions: objects of one type with equal `_key()`
     compare and hash equal, so they share one compiled program."""
 
     def _key(self):
@@ -17,6 +17,10 @@ class Trainer:
 
     def __hash__(self) -> int:
         return hash(self._key())
+
+
+class Trainer(StaticByKey):
+    """Trainers with equal settings (`_key()`) share one compiled program."""
 
     def evaluation_key(self):
         """What `evaluate` depends on; see `Evaluation`."""
@@ -30,7 +34,7 @@ class Trainer:
         return jax.eval_shape(self.init_policy, jax.random.key(0))
 
 
-class Evaluation:
+class Evaluation(StaticByKey):
     """A trainer's `evaluate` as a jit static argument. Trainers whose evaluation is
     the same program (equal `evaluation_key()`, the same `evaluate`) compare equal here
     though their training differs, so the source PPO, the authorized fine-tune and TCRL
@@ -41,9 +45,3 @@ class Evaluation:
 
     def _key(self):
         return type(self.trainer).evaluate, self.trainer.evaluation_key()
-
-    def __eq__(self, other) -> bool:
-        return isinstance(other, Evaluation) and other._key() == self._key()
-
-    def __hash__(self) -> int:
-        return hash(self._key())
