@@ -442,7 +442,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "fast": {"env.num_source_envs": 2048, "env.envs_per_domain": 256,
              "ppo.total_env_steps": 20_000_000, "ppo.steps_per_collect": 65536,
              "ppo.minibatch_size": 8192, "ppo.epochs": 4, "steps_per_log": 327680,
-             "eval_every": 2_000_000, "checkpoint_every": 2_000_000},
+             "eval_every": 2_000_000, "checkpoint_every": 2_000_000,
+             # D_auth as large as one collect, as in the paper (2,048 states, 2,048 steps):
+             # it must hold a minibatch of 8,192.
+             "authorized_dataset_size": 65536},
     # The paper's Section 5.2 (env=maze selects it): 16 source + 16 unauthorized mazes,
     # 3,000 steps each per stage. DQN settings and TCRL readings: docs/method.md.
     "maze": {"algo": "tcrl", "seeds": 1, "env.num_source_envs": 16, "steps_per_log": 4800,

@@ -231,7 +231,8 @@ def _evaluations(rows: list[dict]) -> list[dict]:
             for step, seed_rows in by_step.items()]
 
 
-def _mean_std(values) -> dict[str, float]:
+def mean_std(values) -> dict:
+    """Mean and standard deviation over seeds, and the values themselves."""
     values = np.asarray(values, float)
     return {"mean": float(np.mean(values)), "std": float(np.std(values)),
             "per_seed": values.tolist()}
@@ -242,15 +243,15 @@ def summarize(evals: list[dict], last_return: np.ndarray, env_steps: int) -> dic
     training episode return."""
     summary: dict[str, Any] = {"env_steps": env_steps,
                                "num_seeds": len(last_return),
-                               "final_train_episode_return": _mean_std(last_return)}
+                               "final_train_episode_return": mean_std(last_return)}
     if evals:
         final = evals[-1]
         for mode in ("deterministic", "stochastic"):
             key = f"eval_return_{mode}"
-            summary[f"final_{key}"] = _mean_std(final[key])
+            summary[f"final_{key}"] = mean_std(final[key])
             best = np.max(np.asarray([e[key] for e in evals]), axis=0)
-            summary[f"best_{key}"] = _mean_std(best)
-        summary["final_eval_length_deterministic"] = _mean_std(
+            summary[f"best_{key}"] = mean_std(best)
+        summary["final_eval_length_deterministic"] = mean_std(
             final["eval_length_deterministic"])
     summary["evaluations"] = evals
     return summary

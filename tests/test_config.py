@@ -26,6 +26,18 @@ def test_preset_applies_first_then_overrides_win():
     assert config.env.episode_length == config_lib.PRESETS["smoke"]["env.episode_length"]
 
 
+def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
+    from tcrl_jax.envs import registry
+
+    for robot in sorted(registry.ROBOTS):
+        for preset in sorted(set(config_lib.PRESETS) - {"maze"}):
+            for algo in config_lib.ALGOS:
+                config = config_lib.parse_overrides([f"env={robot}", f"preset={preset}",
+                                                     f"algo={algo}"])
+                assert (config.env.name, config.preset, config.algo) == (robot, preset, algo)
+    assert config_lib.parse_overrides(["env=maze"]).preset == "maze"
+
+
 @pytest.mark.parametrize("args, message", [
     (["env=hoper"], "env='hoper' is not a known environment.*hopper"),
     (["preset=huge"], "unknown preset 'huge'.*smoke"),

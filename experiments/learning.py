@@ -1,0 +1,272 @@
+"""Learning at equal env steps: our PPO against brax's PPO on the same MJX environment.
+
+    python experiments/learning.py [--env hopper] [--preset fast] [--env-steps 3000000]
+        [--seeds 3] [--evals 10] [--parts ours,brax] [--budget-s 540]
+        [--set key=value ...] [--out experiments/results] [--tag gpu]
+
+- ours: the product itself, `python -m tcrl_jax.train env=<env> algo=ppo preset=<preset>
+  seeds=<seeds> ppo.total_env_steps=<env steps> eval_every=<env steps / evals>` (the
+  seeds vmapped in one program), run through `pipeline_run.advance`: it runs within
+  `--budget-s` and resumes from its checkpoint at the next call
+  (experiments/runs/learning_<env>_<tag>/, git-ignored).
+- brax: `brax.training.agents.ppo.train`, one seed after another, on the same robot,
+  number of environments and env steps, with our configuration's settings wherever
+  brax has the same knob (`brax_settings`); a seed already in the results file is not
+  run again, so a call stopped at its limit keeps the seeds it finished.
+Both are evaluated the same way at the end: `evaluation.evaluate` (one episode in each
+of 2 x eval_episodes environments of the source domain, half deterministic, half
+sampling) with the same key; the curves are each library's own periodic evaluation
+(deterministic). Writes learning_<env>_<tag>.json after every part and seed, and a plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import functools
+import json
+import pathlib
+import sys
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+import pipeline_run  # noqa: E402
+from tcrl_jax import config as config_lib  # noqa: E402
+from tcrl_jax import checkpoint, evaluation, loop  # noqa: E402
+from tcrl_jax.agents.ppo import PPO, PPOConfig  # noqa: E402
+from tcrl_jax.envs import batched, registry  # noqa: E402
+
+PARTS = ("ours", "brax")
+
+# What brax's PPO does its own way, recorded beside its results.
+UNMATCHED = {
+    "learning rate": "ours decays linearly to 0 (ppo.anneal_lr); brax's is constant",
+    "reward scaling": "ours divides by a running std of the discounted return "
+                      "(ppo.scale_rewards); brax multiplies by a constant (1.0)",
+    "advantages": "ours recomputes GAE with the current critic before each epoch "
+                  "(ppo.recompute_advantages); brax computes them once per batch",
+    "policy distribution": "ours: a Gaussian with a state-independent log-std, the sample "
+                           "clipped to [-1, 1]; brax: its default tanh-squashed Gaussian",
+    "time limit": "ours bootstraps a truncated episode from its critic; brax 0.14.2's "
+                  "bootstrap_on_timeout reads a `time_out` field that its EpisodeWrapper does "
+                  "not set, so brax runs with it off",
+    "initialization": "ours orthogonal, last policy layer x 0.01; brax's lecun_uniform",
+}
+
+
+def brax_settings(ppo: PPOConfig, num_envs: int) -> dict:
+    """brax `ppo.train` keyword arguments with `ppo`'s batch and update settings: each
+    brax training step collects one `steps_per_collect`-transition batch from
+    `num_envs` environments and makes `epochs` passes of the same minibatches."""
+    unroll, minibatches = ppo.steps_per_collect // num_envs, ppo.steps_per_collect // ppo.minibatch_size
+    if num_envs % minibatches:
+        raise ValueError(f"{minibatches} minibatches per collect must divide num_envs={num_envs} "
+                         f"for brax (its minibatch is whole environments' unrolls)")
+    return {"num_envs": num_envs, "unroll_length": unroll,
+            "num_minibatches": minibatches, "batch_size": num_envs // minibatches,
+            "num_updates_per_batch": ppo.epochs, "learning_rate": ppo.learning_rate,
+            "entropy_cost": ppo.ent_coef, "discounting": ppo.gamma,
+            "gae_lambda": ppo.gae_lambda, "clipping_epsilon": ppo.clip_eps,
+            "max_grad_norm": ppo.max_grad_norm, "vf_loss_coefficient": ppo.vf_coef,
+            "normalize_advantage": ppo.normalize_advantages,
+            "normalize_observations": ppo.normalize_observations}
+
+
+def final_evaluation(config: config_lib.Config, deterministic, stochastic) -> dict:
+    """`evaluation.evaluate` on the source domain, with a key fixed for every run."""
+    env = batched.make_env([config.source_domain()], 2 * config.eval_episodes,
+                           config.env.episode_length)
+    found = jax.jit(lambda e, k: evaluation.evaluate(e, deterministic, stochastic, k))(
+        env, jax.random.key(12345))
+    return {key: float(found[key]) for key in evaluation.EVAL_KEYS}
+
+
+def run_ours(config: config_lib.Config, overrides: list[str], name: str,
+             budget_s: float) -> dict | None:
+    """Advance our run within `budget_s`; its summary and curves once finished."""
+    start = time.perf_counter()
+    pipeline_run.advance(name, config.env.name, overrides, budget_s)
+    run_dir = pipeline_run.run_folder(name)
+    summary_path = run_dir / "source" / "summary.json" if run_dir else None
+    if summary_path is None or not summary_path.exists():
+        return None
+    summary = json.loads(summary_path.read_text())
+    ppo = PPO(config.ppo, *registry.env_sizes(config.env.name), config.env.num_source_envs)
+    policies = checkpoint.load_policy(run_dir / "source", ppo.policy_template(),
+                                      config.checkpoint_meta("ppo"))
+    finals = []
+    for seed in range(config.seeds):
+        policy = jax.tree.map(lambda x: x[seed], policies)
+        finals.append(final_evaluation(
+            config, ppo.policy(policy["params"], policy["obs_stats"], deterministic=True),
+            ppo.policy(policy["params"], policy["obs_stats"])))
+    curve = {}
+    with open(run_dir / "source" / "metrics.csv") as rows:
+        for row in csv.DictReader(rows):
+            value = float(row["eval_return_deterministic"])
+            if not np.isnan(value):
+                curve.setdefault(int(row["env_steps"]), []).append(value)
+    return {"run_dir": str(run_dir), "last_call_wall_s": time.perf_counter() - start,
+            "env_steps": summary["env_steps"],
+            "final_per_seed": finals,
+            "final": {key: loop.mean_std([f[key] for f in finals]) for key in evaluation.EVAL_KEYS[:2]},
+            "summary_final": {key: summary[f"final_{key}"] for key in
+                              ("eval_return_deterministic", "eval_return_stochastic")},
+            "best_eval_return_deterministic": summary["best_eval_return_deterministic"],
+            "curve": {"env_steps": sorted(curve),
+                      "eval_return_deterministic": [curve[s] for s in sorted(curve)]}}
+
+
+def patch_brax_for_new_jax() -> None:
+    """brax 0.14.2 calls `jax.device_put_replicated`, removed in jax 0.8."""
+    if hasattr(jax, "device_put_replicated"):
+        return
+    import jax.numpy as jnp
+
+    def device_put_replicated(tree, devices):
+        return jax.device_put(jax.tree.map(lambda x: jnp.stack([x] * len(devices)), tree),
+                              devices[0])
+
+    jax.device_put_replicated = device_put_replicated
+
+
+def run_brax_seed(config: config_lib.Config, seed: int, env_steps: int, evals: int) -> dict:
+    """One brax PPO run: its own evaluation curve, then ours of its final policy."""
+    import flax.linen as nn
+    from brax.training.agents.ppo import networks as brax_networks
+    from brax.training.agents.ppo import train as brax_ppo
+
+    patch_brax_for_new_jax()
+    records, start = [], time.perf_counter()
+
+    def progress(step, metrics):
+        records.append({"env_steps": int(step), "wall_s": time.perf_counter() - start,
+                        **{k: float(v) for k, v in metrics.items()
+                           if k in ("eval/episode_reward", "training/sps")}})
+
+    networks = functools.partial(brax_networks.make_ppo_networks,
+                                 policy_hidden_layer_sizes=tuple(config.ppo.hidden),
+                                 value_hidden_layer_sizes=tuple(config.ppo.hidden),
+                                 activation=nn.tanh)
+    make_policy, params, _ = brax_ppo.train(
+        environment=registry.make_brax_env(config.env.name), num_timesteps=env_steps,
+        episode_length=config.env.episode_length or
+        registry.get_robot(config.env.name).episode_length,
+        num_evals=evals + 1, num_eval_envs=config.eval_episodes, deterministic_eval=True,
+        network_factory=networks, progress_fn=progress, seed=seed,
+        **brax_settings(config.ppo, config.env.num_source_envs))
+    wall_s = time.perf_counter() - start
+    deterministic, stochastic = (make_policy(params, deterministic=d) for d in (True, False))
+    final = final_evaluation(config, lambda obs, key: deterministic(obs, key)[0],
+                             lambda obs, key: stochastic(obs, key)[0])
+    return {"seed": seed, "wall_s": wall_s, "final": final, "curve": records,
+            "env_steps": records[-1]["env_steps"] if records else None}
+
+
+def plot(result: dict, path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ours = result["parts"].get("ours")
+    if ours:
+        steps = np.asarray(ours["curve"]["env_steps"])
+        values = ours["curve"]["eval_return_deterministic"]
+        mean = np.asarray([np.mean(v) for v in values])
+        std = np.asarray([np.std(v) for v in values])
+        ax.plot(steps, mean, "o-", label=f"ours ({len(values[0]) if values else 0} seeds)")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    runs = result["parts"].get("brax", {}).get("seeds", [])
+    if runs:
+        points = [[(r["env_steps"], r["eval/episode_reward"]) for r in run["curve"]
+                   if "eval/episode_reward" in r] for run in runs]
+        length = min(len(p) for p in points)
+        steps = np.asarray([p[0] for p in points[0][:length]])
+        values = np.asarray([[p[1] for p in run[:length]] for run in points])
+        ax.plot(steps, values.mean(0), "s-", label=f"brax PPO ({len(runs)} seeds)")
+        ax.fill_between(steps, values.mean(0) - values.std(0), values.mean(0) + values.std(0),
+                        alpha=0.2)
+    ax.set(xlabel="env steps", ylabel="deterministic evaluation return",
+           title=f"{result['env']}, {result['num_envs']} envs, "
+                 f"{result['provenance']['device']}")
+    ax.grid(True, alpha=0.3)
+    if ax.lines:
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--env", default="hopper")
+    parser.add_argument("--preset", default="fast")
+    parser.add_argument("--env-steps", type=int, default=3_000_000)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--evals", type=int, default=10)
+    parser.add_argument("--parts", default=",".join(PARTS))
+    parser.add_argument("--budget-s", type=float, default=540,
+                        help="the most seconds our run may take in this call")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="further overrides for both (e.g. env.num_source_envs=4096)")
+    parser.add_argument("--out", default=str(common.RESULTS))
+    parser.add_argument("--tag", default=jax.default_backend())
+    args = parser.parse_args()
+    parts = args.parts.split(",")
+    unknown = sorted(set(parts) - set(PARTS))
+    if unknown or args.evals < 1 or args.seeds < 1:
+        raise SystemExit(f"--parts {unknown} (allowed {list(PARTS)}), --evals={args.evals} "
+                         f"and --seeds={args.seeds} (both >= 1): check these")
+    overrides = ["algo=ppo", f"preset={args.preset}", f"seeds={args.seeds}",
+                 f"ppo.total_env_steps={args.env_steps}",
+                 f"eval_every={max(1, args.env_steps // args.evals)}", *args.set]
+    try:
+        config = config_lib.parse_overrides([f"env={args.env}", *overrides])
+        brax_settings(config.ppo, config.env.num_source_envs)
+    except (config_lib.ConfigError, ValueError) as error:
+        raise SystemExit(f"error: {error}")
+    name = f"learning_{args.env}_{args.tag}"
+    out = pathlib.Path(args.out)
+    path = out / f"{name}.json"
+    previous = json.loads(path.read_text()) if path.exists() else {}
+    result = {"provenance": common.provenance(), "env": args.env, "preset": args.preset,
+              "num_envs": config.env.num_source_envs, "env_steps": args.env_steps,
+              "overrides": overrides, "config": config_lib.to_dict(config),
+              "brax_settings": brax_settings(config.ppo, config.env.num_source_envs),
+              "unmatched": UNMATCHED, "parts": previous.get("parts", {})}
+
+    def save() -> None:
+        common.write(name, result, out)
+        plot(result, out / f"{name}.png")
+
+    if "ours" in parts:
+        found = run_ours(config, overrides, name, args.budget_s)
+        if found is not None:
+            result["parts"]["ours"] = found
+        save()
+    if "brax" in parts:
+        brax = result["parts"].setdefault("brax", {"seeds": []})
+        for seed in range(args.seeds):
+            if any(run["seed"] == seed for run in brax["seeds"]):
+                continue
+            brax["seeds"].append(run_brax_seed(config, seed, args.env_steps, args.evals))
+            brax["final"] = {key: loop.mean_std([run["final"][key] for run in brax["seeds"]])
+                             for key in evaluation.EVAL_KEYS[:2]}
+            save()
+    save()
+    print(json.dumps({part: value.get("final") for part, value in result["parts"].items()},
+                     indent=1))
+    print(f"wrote {path} and .png")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,35 @@
+"""experiments/learning.py: brax's PPO is given our batch and update settings."""
+
+import pathlib
+import sys
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+
+import learning  # noqa: E402
+from tcrl_jax import config as config_lib  # noqa: E402
+
+
+@pytest.mark.parametrize("preset", ["fast", "paper", "smoke"])
+def test_brax_collects_and_updates_as_our_preset_does(preset):
+    config = config_lib.parse_overrides(["env=hopper", f"preset={preset}", "algo=ppo"])
+    ppo, num_envs = config.ppo, config.env.num_source_envs
+    settings = learning.brax_settings(ppo, num_envs)
+    # brax: one training step unrolls batch_size x num_minibatches environment
+    # sequences of unroll_length steps, from num_envs environments.
+    per_update = settings["batch_size"] * settings["num_minibatches"] * settings["unroll_length"]
+    assert per_update == ppo.steps_per_collect
+    assert settings["batch_size"] * settings["num_minibatches"] == num_envs
+    assert settings["batch_size"] * settings["unroll_length"] == ppo.minibatch_size
+    assert settings["num_updates_per_batch"] == ppo.epochs
+    assert (settings["learning_rate"], settings["discounting"], settings["clipping_epsilon"]) \
+        == (ppo.learning_rate, ppo.gamma, ppo.clip_eps)
+
+
+def test_a_minibatch_count_brax_cannot_form_is_refused():
+    config = config_lib.parse_overrides(["env=hopper", "algo=ppo", "env.num_source_envs=48",
+                                         "ppo.steps_per_collect=3072", "ppo.minibatch_size=96"])
+    # 32 minibatches of 96 transitions: brax would need whole unrolls of 48 / 32 envs.
+    with pytest.raises(ValueError, match="32 minibatches per collect must divide num_envs=48"):
+        learning.brax_settings(config.ppo, config.env.num_source_envs)
