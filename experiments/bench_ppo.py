@@ -116,14 +116,7 @@ def time_brax(robot: str, num_envs: int) -> dict:
 
     from tcrl_jax.envs import registry
 
-    if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.8; brax 0.14.2 calls it
-        import jax.numpy as jnp
-
-        def device_put_replicated(tree, devices):
-            return jax.device_put(jax.tree.map(lambda x: jnp.stack([x] * len(devices)), tree),
-                                  devices[0])
-
-        jax.device_put_replicated = device_put_replicated
+    common.patch_brax_for_new_jax()
     env = registry.make_brax_env(robot)
     per_update = num_envs * 16
     records = []

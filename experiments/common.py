@@ -18,3 +18,19 @@ def write(name: str, payload: dict, out_dir: pathlib.Path | None = None) -> path
     path = out_dir / f"{name}.json"
     write_json(path, payload)
     return path
+
+
+def patch_brax_for_new_jax() -> None:
+    """brax 0.14.2's PPO calls `jax.device_put_replicated`, removed in jax 0.8: a stand-in
+    that stacks one copy per device on the first (every caller here uses one device)."""
+    import jax
+
+    if hasattr(jax, "device_put_replicated"):
+        return
+    import jax.numpy as jnp
+
+    def device_put_replicated(tree, devices):
+        return jax.device_put(jax.tree.map(lambda x: jnp.stack([x] * len(devices)), tree),
+                              devices[0])
+
+    jax.device_put_replicated = device_put_replicated

@@ -124,26 +124,13 @@ def run_ours(config: config_lib.Config, overrides: list[str], name: str,
                       "eval_return_deterministic": [curve[s] for s in sorted(curve)]}}
 
 
-def patch_brax_for_new_jax() -> None:
-    """brax 0.14.2 calls `jax.device_put_replicated`, removed in jax 0.8."""
-    if hasattr(jax, "device_put_replicated"):
-        return
-    import jax.numpy as jnp
-
-    def device_put_replicated(tree, devices):
-        return jax.device_put(jax.tree.map(lambda x: jnp.stack([x] * len(devices)), tree),
-                              devices[0])
-
-    jax.device_put_replicated = device_put_replicated
-
-
 def run_brax_seed(config: config_lib.Config, seed: int, env_steps: int, evals: int) -> dict:
     """One brax PPO run: its own evaluation curve, then ours of its final policy."""
     import flax.linen as nn
     from brax.training.agents.ppo import networks as brax_networks
     from brax.training.agents.ppo import train as brax_ppo
 
-    patch_brax_for_new_jax()
+    common.patch_brax_for_new_jax()
     records, start = [], time.perf_counter()
 
     def progress(step, metrics):
