@@ -232,10 +232,6 @@ def is_finished(run_dir: pathlib.Path, stage: str) -> bool:
     if stage == "randomization":
         path = run_dir / "randomization" / randomization.ARTIFACT
         return path.exists() and json.loads(path.read_text()).get("complete", False)
-    if stage == "transfer":
-        from tcrl_jax.transfer import STARTS
-
-        return all((run_dir / "transfer" / s / loop.SUMMARY).exists() for s in STARTS)
     if stage == "report":
         from tcrl_jax.report import REPORT
 

@@ -212,16 +212,16 @@ def table1_ratios(returns: dict[str, dict[str, float]]) -> dict[str, float]:
 def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
     """Per start and group: final and area-per-step deterministic evaluation returns
     (mean over seeds, and per seed), and Table 1's ratios from each."""
-    from tcrl_jax.transfer import GROUPS, STARTS
+    from tcrl_jax.transfer import GROUPS, STARTS, agents_of
 
     final: dict[str, dict[str, float]] = {}
     area: dict[str, dict[str, float]] = {}
     per_seed: dict[str, dict[str, Any]] = {}
+    curves = agent_curves(run_dir / "transfer", "eval_return_deterministic")
     for start in STARTS:
-        curves = agent_curves(run_dir / "transfer" / start, "eval_return_deterministic")
         final[start], area[start], per_seed[start] = {}, {}, {}
-        for g, group in enumerate(GROUPS):
-            agents = range(g * num_seeds, (g + 1) * num_seeds)
+        for group in GROUPS:
+            agents = agents_of(start, group, num_seeds)
             finals = [float(curves[a][1][-1]) for a in agents]
             areas = [area_per_step(*curves[a]) for a in agents]
             final[start][group], area[start][group] = float(np.mean(finals)), float(np.mean(areas))
@@ -266,15 +266,14 @@ def _plot_transfer(config: config_lib.Config, run_dir: pathlib.Path, path: pathl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tcrl_jax.transfer import GROUPS, STARTS
+    from tcrl_jax.transfer import GROUPS, STARTS, agents_of
 
     labels = {"ppo": "PPO", "tcrl": "TCRL", "scratch": "PPO_Random"}
+    curves = agent_curves(run_dir / "transfer", "eval_return_deterministic")
     fig, axes = plt.subplots(1, len(GROUPS), figsize=(11, 4.2), sharey=True)
-    for ax, (g, group) in zip(axes, enumerate(GROUPS)):
-        agents = [g * config.seeds + s for s in range(config.seeds)]
+    for ax, group in zip(axes, GROUPS):
         for start in STARTS:
-            curves = agent_curves(run_dir / "transfer" / start, "eval_return_deterministic")
-            steps, mean, low, high = mean_curve(curves, agents)
+            steps, mean, low, high = mean_curve(curves, agents_of(start, group, config.seeds))
             line, = ax.plot(steps, mean, "o-", ms=3, label=labels[start])
             ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
         ax.set(xlabel="fine-tune env steps", ylabel="evaluation return (deterministic)",

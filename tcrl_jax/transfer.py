@@ -6,9 +6,10 @@ settings on two target groups: the authorized domain, and `transfer.num_unauthor
 domains` unauthorized domains drawn fresh from the randomization ranges with their
 own key, so none was seen in training (spread over `env.num_source_envs`
 environments, one or more each). Evaluations run on the group's first
-`transfer.eval_domains` domains. All fine-tunes of one starting point (both groups x
-seeds) run in one program: stage `transfer/<start>`, agent g·seeds + s for group g,
-seed s, starting from seed s of its starting point.
+`transfer.eval_domains` domains. Every fine-tune (starts x groups x seeds) runs in
+one program, stage `transfer`: agent `agents_of(start, group, seeds)[s]` is seed s of
+that start on that group. At the paper's 32 environments per fine-tune MJX is
+latency-bound, so the 3 starts side by side cost little more than one.
 """
 
 from __future__ import annotations
@@ -39,39 +40,49 @@ def target_domains(config: config_lib.Config) -> dict[str, list[domains_lib.Doma
                 config, key, config.transfer.num_unauthorized_domains)}
 
 
+def agents_of(start: str, group: str, num_seeds: int) -> list[int]:
+    """The agents of the transfer stage that fine-tune `start` on `group`, by seed
+    (start-major, then group, then seed)."""
+    first = (STARTS.index(start) * len(GROUPS) + GROUPS.index(group)) * num_seeds
+    return list(range(first, first + num_seeds))
+
+
 def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, loop.PerSeed]:
-    """(training, evaluation) environments of every agent, group-major: group g's
-    environments cycle through its domains; evaluation cycles through the first
+    """(training, evaluation) environments of every agent, in `agents_of` order: group
+    g's environments cycle through its domains; evaluation cycles through the first
     `transfer.eval_domains` of them in each half (deterministic, stochastic)."""
     every = [d for group in GROUPS for d in targets[group]]
     env = batched.make_env(every, 1, config.env.episode_length)
     first = {"authorized": 0, "unauthorized": len(targets["authorized"])}
-    train, evaluate = [], []
+    train, evaluate = {}, {}
     for group in GROUPS:
         count = len(targets[group])
         shown = min(count, config.transfer.eval_domains)
-        train += [first[group] + np.arange(config.env.num_source_envs) % count] * config.seeds
+        train[group] = first[group] + np.arange(config.env.num_source_envs) % count
         half = first[group] + np.arange(config.eval_episodes) % shown
-        evaluate += [np.concatenate([half, half])] * config.seeds
-    return loop.PerSeed.from_indices(env, np.stack(train)), \
-        loop.PerSeed.from_indices(env, np.stack(evaluate))
+        evaluate[group] = np.concatenate([half, half])
+    order = [group for _ in STARTS for group in GROUPS for _ in range(config.seeds)]
+    return loop.PerSeed.from_indices(env, np.stack([train[g] for g in order])), \
+        loop.PerSeed.from_indices(env, np.stack([evaluate[g] for g in order]))
 
 
-def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO,
-                      start: str) -> dict:
-    """Seed s of `start` for every agent (both groups), leading axis groups x seeds."""
-    if start == "scratch":
-        keys = jax.random.split(jax.random.key(config.seed + 21), config.seeds)
-        one_per_seed = loop.map_seeds(ppo.init_policy, (keys,))
-    else:
-        stage = "source" if start == "ppo" else "tcrl"
-        one_per_seed = checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
-                                              config.checkpoint_meta(start))
-    return jax.tree.map(lambda x: np.concatenate([x] * len(GROUPS)), one_per_seed)
+def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO) -> dict:
+    """Every agent's starting policy, in `agents_of` order: seed s of its start."""
+    per_start = []
+    for start in STARTS:
+        if start == "scratch":
+            keys = jax.random.split(jax.random.key(config.seed + 21), config.seeds)
+            one_per_seed = loop.map_seeds(ppo.init_policy, (keys,))
+        else:
+            stage = "source" if start == "ppo" else "tcrl"
+            one_per_seed = checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
+                                                  config.checkpoint_meta(start))
+        per_start += [one_per_seed] * len(GROUPS)
+    return jax.tree.map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *per_start)
 
 
 def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
-    """Fine-tune each start on both target groups; returns every stage summary."""
+    """Fine-tune every start on both target groups in one program; the stage summary."""
     targets = target_domains(config)
     record_or_check_json(run_dir / "transfer" / TARGETS,
                          {group: [d.to_json() for d in found] for group, found in targets.items()},
@@ -84,13 +95,8 @@ def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict
     spc = ppo_config.steps_per_collect
     schedule = loop.Schedule(ppo_config.num_collects, config.steps_per_log // spc, spc,
                              config.eval_every, config.checkpoint_every)
-    num_agents = len(GROUPS) * config.seeds
-    summaries = {}
-    for index, start in enumerate(STARTS):
-        keys, eval_key = loop.keys_for_seeds(config.seed + 30 + index, num_agents)
-        summaries[start] = loop.run_stage(
-            run_dir / "transfer" / start, f"transfer/{start}", ppo, env, eval_env, schedule,
-            config.checkpoint_meta("ppo", num_agents), keys, eval_key,
-            starting_policies(config, run_dir, ppo, start))
-    return {"env_steps": ppo_config.total_env_steps, "num_seeds": config.seeds,
-            "starts": summaries}
+    num_agents = len(STARTS) * len(GROUPS) * config.seeds
+    keys, eval_key = loop.keys_for_seeds(config.seed + 30, num_agents)
+    return loop.run_stage(run_dir / "transfer", "transfer", ppo, env, eval_env, schedule,
+                          config.checkpoint_meta("ppo", num_agents), keys, eval_key,
+                          starting_policies(config, run_dir, ppo))

@@ -30,7 +30,7 @@ def finished_run(tmp_path_factory):
 
 def test_every_stage_runs_and_the_report_holds_finite_ratios(finished_run):
     run_dir = finished_run
-    for stage in ("source", "authorized", "tcrl", *[f"transfer/{s}" for s in transfer.STARTS]):
+    for stage in ("source", "authorized", "tcrl", "transfer"):
         assert (run_dir / stage / "summary.json").exists(), stage
     text = (run_dir / "report.md").read_text()
     assert "## Table 1" in text and "TCRL_Trans_Unauth" in text
@@ -44,9 +44,32 @@ def test_every_stage_runs_and_the_report_holds_finite_ratios(finished_run):
     # The unauthorized targets are fresh draws, not the training domain.
     trained_on = json.loads((run_dir / "tcrl" / "unauthorized_domains.json").read_text())
     assert not any(t in trained_on for t in targets["unauthorized"])
-    # Two groups x one seed per start; each agent fine-tuned for the attacker's budget.
-    summary = json.loads((run_dir / "transfer" / "scratch" / "summary.json").read_text())
-    assert summary["num_seeds"] == 2 and summary["env_steps"] == 512
+    # Three starts x two groups x one seed in one program; each agent fine-tuned for the
+    # attacker's budget, and each start's seed on each group is its own agent.
+    summary = json.loads((run_dir / "transfer" / "summary.json").read_text())
+    assert summary["num_seeds"] == 6 and summary["env_steps"] == 512
+    agents = [transfer.agents_of(s, g, 1)[0] for s in transfer.STARTS for g in transfer.GROUPS]
+    assert sorted(agents) == list(range(6))
+
+
+def test_each_transfer_agent_starts_from_its_start_and_seed(finished_run):
+    from tcrl_jax import checkpoint
+    from tcrl_jax.agents.ppo import PPO
+
+    config = config_lib.load_run_config(str(finished_run))
+    meta = config.checkpoint_meta("ppo")
+    ppo = PPO(config.ppo, meta.observation_size, meta.action_size, config.env.num_source_envs)
+    starts = transfer.starting_policies(config, finished_run, ppo)
+    saved = {start: checkpoint.load_policy(finished_run / stage, ppo.policy_template())
+             for start, stage in (("ppo", "source"), ("tcrl", "tcrl"))}
+    first_kernel = lambda policy: np.asarray(  # noqa: E731
+        policy["params"]["actor"]["params"]["features"]["Dense_0"]["kernel"])
+    for group in transfer.GROUPS:
+        for start, policy in saved.items():
+            (agent,) = transfer.agents_of(start, group, 1)
+            np.testing.assert_array_equal(first_kernel(starts)[agent], first_kernel(policy)[0])
+        (scratch,) = transfer.agents_of("scratch", group, 1)
+        assert not np.array_equal(first_kernel(starts)[scratch], first_kernel(saved["ppo"])[0])
 
 
 def test_the_run_folder_holds_the_config_metrics_events_and_summary(finished_run):
@@ -83,7 +106,7 @@ def test_a_rerun_skips_finished_stages_and_stage_runs_one(finished_run, capsys):
     before = (finished_run / "source" / "metrics.csv").read_text()
     assert train.main([f"resume={finished_run}"]) == 0
     out = capsys.readouterr().out
-    assert "[source] finished earlier" in out and "[transfer/tcrl] finished earlier" in out
+    assert "[source] finished earlier" in out and "[transfer] finished earlier" in out
     assert (finished_run / "source" / "metrics.csv").read_text() == before
     assert train.main([f"resume={finished_run}", "stage=report"]) == 0
     out = capsys.readouterr().out
