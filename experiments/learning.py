@@ -13,7 +13,8 @@
   number of environments and env steps, with our configuration's settings wherever
   brax has the same knob (`brax_settings`); a seed already in the results file is not
   run again, so a call stopped at its limit keeps the seeds it finished.
-Both are evaluated the same way at the end: `evaluation.evaluate` (one episode in each
+`--env-steps` is rounded up to whole collects between the `--evals` evaluations, so that
+both run the same steps (`equal_budget`). Both are evaluated the same way at the end: `evaluation.evaluate` (one episode in each
 of 2 x eval_episodes environments of the source domain, half deterministic, half
 sampling) with the same key; the curves are each library's own periodic evaluation
 (deterministic). Writes learning_<env>_<tag>.json after every part and seed, and a plot.
@@ -77,6 +78,14 @@ def brax_settings(ppo: PPOConfig, num_envs: int) -> dict:
             "max_grad_norm": ppo.max_grad_norm, "vf_loss_coefficient": ppo.vf_coef,
             "normalize_advantage": ppo.normalize_advantages,
             "normalize_observations": ppo.normalize_observations}
+
+
+def equal_budget(requested: int, steps_per_collect: int, evals: int) -> tuple[int, int]:
+    """(total env steps, env steps between evaluations): `requested` rounded up so that
+    both libraries run the same whole collects between evaluations (brax rounds each of
+    its evaluation epochs up to whole training steps)."""
+    between = -(-requested // (evals * steps_per_collect)) * steps_per_collect
+    return between * evals, between
 
 
 def final_evaluation(config: config_lib.Config, deterministic, stochastic) -> dict:
@@ -213,20 +222,28 @@ def main() -> None:
     if unknown or args.evals < 1 or args.seeds < 1:
         raise SystemExit(f"--parts {unknown} (allowed {list(PARTS)}), --evals={args.evals} "
                          f"and --seeds={args.seeds} (both >= 1): check these")
-    overrides = ["algo=ppo", f"preset={args.preset}", f"seeds={args.seeds}",
-                 f"ppo.total_env_steps={args.env_steps}",
-                 f"eval_every={max(1, args.env_steps // args.evals)}", *args.set]
     try:
+        chosen = config_lib.parse_overrides([f"env={args.env}", "algo=ppo",
+                                             f"preset={args.preset}", *args.set])
+        env_steps, eval_every = equal_budget(args.env_steps, chosen.ppo.steps_per_collect,
+                                             args.evals)
+        overrides = ["algo=ppo", f"preset={args.preset}", f"seeds={args.seeds}",
+                     f"ppo.total_env_steps={env_steps}", f"eval_every={eval_every}", *args.set]
         config = config_lib.parse_overrides([f"env={args.env}", *overrides])
         brax_settings(config.ppo, config.env.num_source_envs)
     except (config_lib.ConfigError, ValueError) as error:
         raise SystemExit(f"error: {error}")
+    if env_steps != args.env_steps:
+        print(f"# --env-steps {args.env_steps:,} rounded up to {env_steps:,}: {args.evals} "
+              f"evaluations {eval_every:,} steps apart, whole collects of "
+              f"{config.ppo.steps_per_collect:,}")
     name = f"learning_{args.env}_{args.tag}"
     out = pathlib.Path(args.out)
     path = out / f"{name}.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
     result = {"provenance": common.provenance(), "env": args.env, "preset": args.preset,
-              "num_envs": config.env.num_source_envs, "env_steps": args.env_steps,
+              "num_envs": config.env.num_source_envs, "env_steps": env_steps,
+              "env_steps_requested": args.env_steps,
               "overrides": overrides, "config": config_lib.to_dict(config),
               "brax_settings": brax_settings(config.ppo, config.env.num_source_envs),
               "unmatched": UNMATCHED, "parts": previous.get("parts", {})}
@@ -245,7 +262,7 @@ def main() -> None:
         for seed in range(args.seeds):
             if any(run["seed"] == seed for run in brax["seeds"]):
                 continue
-            brax["seeds"].append(run_brax_seed(config, seed, args.env_steps, args.evals))
+            brax["seeds"].append(run_brax_seed(config, seed, env_steps, args.evals))
             brax["final"] = {key: loop.mean_std([run["final"][key] for run in brax["seeds"]])
                              for key in evaluation.EVAL_KEYS[:2]}
             save()

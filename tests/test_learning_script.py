@@ -33,3 +33,10 @@ def test_a_minibatch_count_brax_cannot_form_is_refused():
     # 32 minibatches of 96 transitions: brax would need whole unrolls of 48 / 32 envs.
     with pytest.raises(ValueError, match="32 minibatches per collect must divide num_envs=48"):
         learning.brax_settings(config.ppo, config.env.num_source_envs)
+
+
+def test_the_budget_is_whole_collects_between_evaluations_for_both():
+    assert learning.equal_budget(3_000_000, 65536, 10) == (3_276_800, 327_680)
+    assert learning.equal_budget(2048, 256, 2) == (2048, 1024)
+    total, between = learning.equal_budget(1, 2048, 3)
+    assert (total, between) == (6144, 2048)
