@@ -159,9 +159,7 @@ def plot(result: dict, path: pathlib.Path) -> None:
             ax.legend()
     device = result["provenance"]["device"]
     fig.suptitle(f"{result['env']} on {device}, commit {result['provenance']['commit']}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path)
 
 
 def main() -> None:

@@ -20,6 +20,15 @@ def write(name: str, payload: dict, out_dir: pathlib.Path | None = None) -> path
     return path
 
 
+def save_figure(fig, path: pathlib.Path) -> None:
+    """Lay out, write as PNG and close a matplotlib figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def patch_brax_for_new_jax() -> None:
     """brax 0.14.2's PPO calls `jax.device_put_replicated`, removed in jax 0.8: a stand-in
     that stacks one copy per device on the first (every caller here uses one device)."""

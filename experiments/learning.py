@@ -197,9 +197,7 @@ def plot(result: dict, path: pathlib.Path) -> None:
     ax.grid(True, alpha=0.3)
     if ax.lines:
         ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path)
 
 
 def main() -> None:
