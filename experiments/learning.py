@@ -14,10 +14,11 @@
   brax has the same knob (`brax_settings`); a seed already in the results file is not
   run again, so a call stopped at its limit keeps the seeds it finished.
 `--env-steps` is rounded up to whole collects between the `--evals` evaluations, so that
-both run the same steps (`equal_budget`). Both are evaluated the same way at the end: `evaluation.evaluate` (one episode in each
-of 2 x eval_episodes environments of the source domain, half deterministic, half
-sampling) with the same key; the curves are each library's own periodic evaluation
-(deterministic). Writes learning_<env>_<tag>.json after every part and seed, and a plot.
+both run the same steps (`equal_budget`). Both are evaluated the same way at the end:
+`evaluation.evaluate` (one episode in each of 2 x eval_episodes environments of the
+source domain, half deterministic, half sampling) with the same key; the curves are
+each library's own periodic evaluation (deterministic). Writes
+learning_<env>_<tag>.json after every part and seed, and a plot.
 """
 
 from __future__ import annotations
@@ -66,7 +67,8 @@ def brax_settings(ppo: PPOConfig, num_envs: int) -> dict:
     """brax `ppo.train` keyword arguments with `ppo`'s batch and update settings: each
     brax training step collects one `steps_per_collect`-transition batch from
     `num_envs` environments and makes `epochs` passes of the same minibatches."""
-    unroll, minibatches = ppo.steps_per_collect // num_envs, ppo.steps_per_collect // ppo.minibatch_size
+    unroll = ppo.steps_per_collect // num_envs
+    minibatches = ppo.steps_per_collect // ppo.minibatch_size
     if num_envs % minibatches:
         raise ValueError(f"{minibatches} minibatches per collect must divide num_envs={num_envs} "
                          f"for brax (its minibatch is whole environments' unrolls)")
@@ -88,13 +90,15 @@ def equal_budget(requested: int, steps_per_collect: int, evals: int) -> tuple[in
     return between * evals, between
 
 
-def final_evaluation(config: config_lib.Config, deterministic, stochastic) -> dict:
-    """`evaluation.evaluate` on the source domain, with a key fixed for every run."""
+def final_evaluation(config: config_lib.Config, act, policies: list) -> list[dict]:
+    """`evaluation.evaluate` of each of `policies` on the source domain, with one key
+    for every run; `act(policy, deterministic)` is its `(obs, key) -> action`. One
+    compilation: the policy is an argument of the jitted evaluation."""
     env = batched.make_env([config.source_domain()], 2 * config.eval_episodes,
                            config.env.episode_length)
-    found = jax.jit(lambda e, k: evaluation.evaluate(e, deterministic, stochastic, k))(
-        env, jax.random.key(12345))
-    return {key: float(found[key]) for key in evaluation.EVAL_KEYS}
+    evaluate = jax.jit(lambda e, p, k: evaluation.evaluate(e, act(p, True), act(p, False), k))
+    found = [evaluate(env, policy, jax.random.key(12345)) for policy in policies]
+    return [{key: float(f[key]) for key in evaluation.EVAL_KEYS} for f in found]
 
 
 def run_ours(config: config_lib.Config, overrides: list[str], name: str,
@@ -110,12 +114,9 @@ def run_ours(config: config_lib.Config, overrides: list[str], name: str,
     ppo = PPO(config.ppo, *registry.env_sizes(config.env.name), config.env.num_source_envs)
     policies = checkpoint.load_policy(run_dir / "source", ppo.policy_template(),
                                       config.checkpoint_meta("ppo"))
-    finals = []
-    for seed in range(config.seeds):
-        policy = jax.tree.map(lambda x: x[seed], policies)
-        finals.append(final_evaluation(
-            config, ppo.policy(policy["params"], policy["obs_stats"], deterministic=True),
-            ppo.policy(policy["params"], policy["obs_stats"])))
+    finals = final_evaluation(
+        config, lambda p, deterministic: ppo.policy(p["params"], p["obs_stats"], deterministic),
+        [jax.tree.map(lambda x: x[seed], policies) for seed in range(config.seeds)])
     curve = {}
     with open(run_dir / "source" / "metrics.csv") as rows:
         for row in csv.DictReader(rows):
@@ -125,7 +126,8 @@ def run_ours(config: config_lib.Config, overrides: list[str], name: str,
     return {"run_dir": str(run_dir), "last_call_wall_s": time.perf_counter() - start,
             "env_steps": summary["env_steps"],
             "final_per_seed": finals,
-            "final": {key: loop.mean_std([f[key] for f in finals]) for key in evaluation.EVAL_KEYS[:2]},
+            "final": {key: loop.mean_std([f[key] for f in finals])
+                      for key in evaluation.EVAL_KEYS[:2]},
             "summary_final": {key: summary[f"final_{key}"] for key in
                               ("eval_return_deterministic", "eval_return_stochastic")},
             "best_eval_return_deterministic": summary["best_eval_return_deterministic"],
@@ -159,9 +161,12 @@ def run_brax_seed(config: config_lib.Config, seed: int, env_steps: int, evals: i
         network_factory=networks, progress_fn=progress, seed=seed,
         **brax_settings(config.ppo, config.env.num_source_envs))
     wall_s = time.perf_counter() - start
-    deterministic, stochastic = (make_policy(params, deterministic=d) for d in (True, False))
-    final = final_evaluation(config, lambda obs, key: deterministic(obs, key)[0],
-                             lambda obs, key: stochastic(obs, key)[0])
+
+    def act(policy_params, deterministic):
+        policy = make_policy(policy_params, deterministic=deterministic)
+        return lambda obs, key: policy(obs, key)[0]
+
+    (final,) = final_evaluation(config, act, [params])
     return {"seed": seed, "wall_s": wall_s, "final": final, "curve": records,
             "env_steps": records[-1]["env_steps"] if records else None}
 
