@@ -18,7 +18,8 @@ both run the same steps (`equal_budget`). Both are evaluated the same way at the
 `evaluation.evaluate` (one episode in each of 2 x eval_episodes environments of the
 source domain, half deterministic, half sampling) with the same key; the curves are
 each library's own periodic evaluation (deterministic). Writes
-learning_<env>_<tag>.json after every part and seed, and a plot.
+learning_<env>_<tag>.json after every part and seed, and a plot. A results file or run
+folder of that tag made with other settings is refused (`check_same_comparison`).
 """
 
 from __future__ import annotations
@@ -205,6 +206,24 @@ def plot(result: dict, path: pathlib.Path) -> None:
     common.save_figure(fig, path)
 
 
+def check_same_comparison(previous: dict, path: pathlib.Path, name: str,
+                          config: config_lib.Config, overrides: list[str]) -> None:
+    """Refuse to continue a comparison (its results file, our run folder) under other
+    settings: brax seeds and our resumed run would otherwise mix two budgets."""
+    if previous and previous.get("overrides") != overrides:
+        raise SystemExit(f"error: {path} holds a comparison with {previous.get('overrides')}, "
+                         f"not {overrides}; choose another --tag or --out")
+    run_dir = pipeline_run.run_folder(name)
+    if run_dir is None:
+        return
+    saved = json.loads((run_dir / config_lib.RUN_CONFIG).read_text())
+    wanted = json.loads(json.dumps(config_lib.to_dict(config)))  # tuples as saved: lists
+    differing = sorted(k for k in wanted if k != "run_root" and saved.get(k) != wanted[k])
+    if differing:
+        raise SystemExit(f"error: {run_dir} was started with other {differing}; choose "
+                         f"another --tag, or remove that folder")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--env", default="hopper")
@@ -244,6 +263,7 @@ def main() -> None:
     out = pathlib.Path(args.out)
     path = out / f"{name}.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
+    check_same_comparison(previous, path, name, config, overrides)
     result = {"provenance": common.provenance(), "env": args.env, "preset": args.preset,
               "num_envs": config.env.num_source_envs, "env_steps": env_steps,
               "env_steps_requested": args.env_steps,

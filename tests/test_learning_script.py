@@ -40,3 +40,26 @@ def test_the_budget_is_whole_collects_between_evaluations_for_both():
     assert learning.equal_budget(2048, 256, 2) == (2048, 1024)
     total, between = learning.equal_budget(1, 2048, 3)
     assert (total, between) == (6144, 2048)
+
+
+def test_a_comparison_is_not_continued_under_other_settings(tmp_path, monkeypatch):
+    import json
+
+    import pipeline_run
+
+    monkeypatch.setattr(pipeline_run, "RUNS", tmp_path)
+    chosen = ["algo=ppo", "preset=smoke", "seeds=2", "ppo.total_env_steps=2048"]
+    config = config_lib.parse_overrides(["env=hopper", *chosen])
+    run_dir = tmp_path / "learning_hopper_t" / "run"
+    run_dir.mkdir(parents=True)
+    saved = config_lib.parse_overrides(["env=hopper", *chosen, f"run_root={run_dir.parent}"])
+    (run_dir / "config.json").write_text(json.dumps(config_lib.to_dict(saved)))
+    learning.check_same_comparison({"overrides": chosen}, tmp_path / "r.json",
+                                   "learning_hopper_t", config, chosen)  # the same: accepted
+    other = ["algo=ppo", "preset=smoke", "seeds=3", "ppo.total_env_steps=2048"]
+    with pytest.raises(SystemExit, match="holds a comparison with"):
+        learning.check_same_comparison({"overrides": chosen}, tmp_path / "r.json",
+                                       "learning_hopper_t", config, other)
+    with pytest.raises(SystemExit, match=r"started with other \['seeds'\]"):
+        learning.check_same_comparison({}, tmp_path / "r.json", "learning_hopper_t",
+                                       config_lib.parse_overrides(["env=hopper", *other]), other)
