@@ -159,6 +159,7 @@ class DistributedConfig:
 
 
 ALGOS = ("ppo", "tcrl")
+EVAL_MODES = ("auto", "alongside", "separate")
 MAZE = "maze"
 ENVIRONMENTS = (*registry.ROBOTS, MAZE)
 
@@ -193,6 +194,13 @@ class Config:
     # count crosses a multiple of eval_every, and at the end; 0: only at the end.
     eval_every: int = 150_000
     eval_episodes: int = 10
+    # How evaluations run. alongside: their environments join the training rollout's
+    # physics batch (almost free on an accelerator, where a step of thousands of MJX
+    # environments costs what one of dozens does; the results, the same, come once
+    # their episodes end, and a checkpoint waits for them). separate: each on its own
+    # after the call that reaches its step (on a CPU every environment costs its
+    # share). auto: alongside on an accelerator, separate on a CPU and for env=maze.
+    eval_mode: str = "auto"
     # Checkpoint the whole training state likewise (and at the end).
     checkpoint_every: int = 150_000
     # With the environments' physics (about 4.7 KB per hopper environment), so that a
@@ -237,6 +245,8 @@ class Config:
         for key in ("eval_every", "checkpoint_every"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"{key}={getattr(self, key)} must be >= 0 (0: only at the end)")
+        if self.eval_mode not in EVAL_MODES:
+            raise ConfigError(f"eval_mode={self.eval_mode!r}; allowed: {list(EVAL_MODES)}")
         if self.env.name not in ENVIRONMENTS:
             raise ConfigError(f"env={self.env.name!r} is not a known environment; allowed: "
                               f"{sorted(ENVIRONMENTS)}")
@@ -248,6 +258,10 @@ class Config:
                               "resume=<run folder> too")
         self.distributed.validate()
         if self.env.name == MAZE:
+            if self.eval_mode == "alongside":
+                raise ConfigError("eval_mode=alongside steps evaluations with MuJoCo "
+                                  "environments; env=maze evaluates separately (auto or "
+                                  "separate)")
             self._check_maze()
             return self
         if self.env.num_unauthorized_domains < 0:
@@ -394,6 +408,14 @@ class Config:
                 "algo=tcrl screens the unauthorized domains with fine-tunes of source policies "
                 f"drawn from P_model, the source stage's seeds: seeds={self.seeds}, at least 2 "
                 "needed (or randomization.filter=false, or domains.unauthorized=FILE)")
+
+    def eval_alongside(self) -> bool:
+        """Whether evaluations run alongside training (`eval_mode`, auto resolved)."""
+        if self.eval_mode == "auto":
+            import jax
+
+            return self.env.name != MAZE and jax.default_backend() != "cpu"
+        return self.eval_mode == "alongside"
 
     def unauthorized_domains(self) -> list[domains_lib.Domain] | None:
         """The domains in `domains.unauthorized`, validated; None when they are to be sampled."""

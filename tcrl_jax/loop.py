@@ -40,6 +40,7 @@ class Schedule:
     eval_every: int  # env steps; 0: only at the end
     checkpoint_every: int  # env steps; 0: only at the end
     checkpoint_env_state: bool = True  # config.checkpoint_env_state
+    eval_alongside: bool = False  # config.eval_mode resolved (Config.eval_alongside)
 
     @property
     def total_steps(self) -> int:
@@ -95,9 +96,25 @@ class PerSeed:
 
 def _map_with_env(fn, env, args: tuple, batching: str | None):
     """`fn(env, *args)` over the seed axis; a `PerSeed` env is mapped alongside."""
-    if isinstance(env, PerSeed):
-        return map_seeds(fn, (env.envs, *args), batching)
-    return map_seeds(lambda *a: fn(env, *a), args, batching)
+    return _map_with_envs(fn, (env,), args, batching)
+
+
+def _map_with_envs(fn, envs: tuple, args: tuple, batching: str | None):
+    """`fn(*envs, *args)` over the seed axis; `PerSeed` envs are mapped alongside."""
+    mapped = [i for i, env in enumerate(envs) if isinstance(env, PerSeed)]
+
+    def call(*values):
+        given = list(envs)
+        for i, env in zip(mapped, values):
+            given[i] = env
+        return fn(*given, *values[len(mapped):])
+
+    return map_seeds(call, (*[envs[i].envs for i in mapped], *args), batching)
+
+
+def envs_per_agent(env) -> int:
+    """The environments each agent (seed) of `env` runs."""
+    return env.envs.domain_index.shape[1] if isinstance(env, PerSeed) else env.num_envs
 
 
 @functools.partial(jax.jit, static_argnums=(0, 3, 4))
@@ -105,6 +122,21 @@ def train_chunk(trainer, env, state, num_collects: int, batching: str | None = N
     """`num_collects` iterations of every seed: (state, metrics [seeds, num_collects])."""
     return _map_with_env(lambda e, s: trainer.steps(e, s, num_collects), env, (state,),
                          batching)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 5, 6))
+def train_chunk_alongside(trainer, env, eval_env, state, in_flight: evaluation.InFlight,
+                          num_collects: int, batching: str | None = None):
+    """`train_chunk` with the evaluations `in_flight` stepped in its rollouts:
+    (state, in_flight, metrics)."""
+
+    def chunk(env, eval_env, state, in_flight):
+        joint = evaluation.Alongside(env, eval_env, trainer.acting(eval_env.num_envs))
+        state = state.replace(env_state=evaluation.AlongsideState(state.env_state, in_flight))
+        state, metrics = trainer.steps(joint, state, num_collects)
+        return state.replace(env_state=state.env_state.train), state.env_state.in_flight, metrics
+
+    return _map_with_envs(chunk, (env, eval_env), (state, in_flight), batching)
 
 
 def evaluate_seeds(trainer, env, policy, key, batching: str | None = None):
@@ -116,6 +148,116 @@ def evaluate_seeds(trainer, env, policy, key, batching: str | None = None):
 def _evaluate_seeds(evaluator: Evaluation, env, policy, key, batching: str | None):
     keys = jax.random.split(key, jax.tree.leaves(policy)[0].shape[0])
     return _map_with_env(evaluator.trainer.evaluate, env, (policy, keys), batching)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _idle_flights(eval_env, policy, num_slots: int, batching: str | None = None):
+    return _map_with_env(lambda e, p: evaluation.InFlight.idle(e, p, num_slots), eval_env,
+                         (policy,), batching)
+
+
+@functools.partial(jax.jit, static_argnums=(5,))
+def _start_flights(eval_env, in_flight, slot, policy, key, batching: str | None = None):
+    """Every seed's `policy` evaluated in `slot`, keyed as `evaluate_seeds` keys it."""
+    keys = jax.random.split(key, jax.tree.leaves(policy)[0].shape[0])
+    return _map_with_env(lambda e, f, p, k: f.start(slot, e, p, k), eval_env,
+                         (in_flight, policy, keys), batching)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _flush_flights(evaluator: Evaluation, eval_env, in_flight, batching: str | None = None):
+    return _map_with_env(lambda e, f: f.flush(e, evaluator.trainer.acting(e.num_envs)),
+                         eval_env, (in_flight,), batching)
+
+
+@jax.jit
+def _flight_results(in_flight: evaluation.InFlight):
+    return in_flight.complete(), in_flight.episodes.summary()
+
+
+class SeparateEvaluations:
+    """Each evaluation run on its own, after the chunk that reached its step."""
+
+    def __init__(self, trainer, eval_env):
+        self.trainer, self.eval_env = trainer, eval_env
+        self._done: dict[int, dict] = {}
+
+    def train(self, env, state, num_collects: int):
+        return train_chunk(self.trainer, env, state, num_collects)
+
+    def start(self, state, key: jax.Array, step: int) -> None:
+        self._done[step] = sharding.to_host(evaluate_seeds(self.trainer, self.eval_env,
+                                                           state.policy(), key))
+
+    def completed(self) -> dict[int, dict]:
+        """The results that came in since the last call, by the step they evaluate."""
+        done, self._done = self._done, {}
+        return done
+
+    def flush(self) -> None:
+        """Finish every evaluation in progress (on their own)."""
+
+    @property
+    def in_progress(self) -> bool:
+        return False
+
+
+class EvaluationsAlongside(SeparateEvaluations):
+    """Evaluations stepped in the training rollouts' physics batch (`evaluation.
+    Alongside`), up to `num_slots` at once; when none is free, or before a checkpoint
+    that cannot wait, the rest of those in progress run on their own."""
+
+    def __init__(self, trainer, eval_env, policy, num_slots: int):
+        super().__init__(trainer, eval_env)
+        self.in_flight = _idle_flights(eval_env, policy, num_slots)
+        self.num_slots = num_slots
+        self._started: dict[int, int] = {}  # slot -> the step it evaluates
+
+    def train(self, env, state, num_collects: int):
+        state, self.in_flight, metrics = train_chunk_alongside(
+            self.trainer, env, self.eval_env, state, self.in_flight, num_collects)
+        return state, metrics
+
+    def start(self, state, key: jax.Array, step: int) -> None:
+        free = [s for s in range(self.num_slots) if s not in self._started]
+        if not free:
+            self.flush()
+            free = list(range(self.num_slots))
+        self.in_flight = _start_flights(self.eval_env, self.in_flight, jnp.int32(free[0]),
+                                        state.policy(), key)
+        self._started[free[0]] = step
+
+    def _collect(self) -> None:
+        """Move the results of complete slots to `_done`, freeing the slots."""
+        if not self._started:
+            return
+        complete, results = sharding.to_host(_flight_results(self.in_flight))
+        for slot, step in list(self._started.items()):
+            if complete[:, slot].all():
+                self._done[step] = {k: v[:, slot] for k, v in results.items()}
+                del self._started[slot]
+
+    def completed(self) -> dict[int, dict]:
+        self._collect()
+        return super().completed()
+
+    def flush(self) -> None:
+        if self._started:
+            self.in_flight = _flush_flights(Evaluation(self.trainer), self.eval_env,
+                                            self.in_flight)
+            self._collect()
+
+    @property
+    def in_progress(self) -> bool:
+        return bool(self._started)
+
+
+def evaluation_slots(schedule: "Schedule", envs: int, episode_length: int) -> int:
+    """Evaluations in progress at once alongside training: those started while one
+    runs its episode (`episode_length` steps of `envs` environments per agent)."""
+    spacing = max(schedule.eval_every or schedule.total_steps,
+                  schedule.collects_per_call * schedule.steps_per_collect)
+    return math.ceil(episode_length * envs / spacing) + 1
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
@@ -195,28 +337,60 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     evals = _evaluations(logger.previous_rows())
     if logger.previous_rows():
         last_return[:] = [r["episode_return"] for r in logger.previous_rows()[-num_seeds:]]
+    if schedule.eval_alongside:
+        evaluator = EvaluationsAlongside(trainer, eval_env, state.policy(), evaluation_slots(
+            schedule, envs_per_agent(eval_env), env_episode_length(eval_env)))
+        # A checkpoint waits for the evaluations in progress (the rows before it must
+        # be logged), but no longer than one evaluation episode of training.
+        defer_limit = env_episode_length(eval_env) * envs_per_agent(env)
+    else:
+        evaluator, defer_limit = SeparateEvaluations(trainer, eval_env), 0
+    results: dict[int, dict] = {}
+    waiting: list[tuple[int, list[dict], bool]] = []  # rows not logged yet, in order
+    checkpoint_due: int | None = None
+
+    def log_ready() -> None:
+        """Log the waiting rows up to the first whose evaluation is still in progress."""
+        while waiting and (not waiting[0][2] or waiting[0][0] in results):
+            step, rows, evaluated = waiting.pop(0)
+            if evaluated:
+                result = results.pop(step)
+                for seed, row in enumerate(rows):
+                    row.update({k: float(result[k][seed]) for k in evaluation.EVAL_KEYS})
+                evals.append({"env_steps": step,
+                              **{k: result[k].tolist() for k in evaluation.EVAL_KEYS}})
+            logger.log(step, rows)
+
     started = time.perf_counter()
     collects = int(sharding.to_host(state.collects).reshape(-1)[0])
     try:
         while collects < schedule.total_collects:
             before = collects * schedule.steps_per_collect
             chunk = min(schedule.collects_per_call, schedule.total_collects - collects)
-            state, metrics = train_chunk(trainer, env, state, chunk)
+            state, metrics = evaluator.train(env, state, chunk)
             collects += chunk
             step = collects * schedule.steps_per_collect
             rows = _seed_rows(sharding.to_host(metrics), last_return)
             last = collects == schedule.total_collects
-            if last or Schedule._crossed(schedule.eval_every, before, step):
-                result = sharding.to_host(evaluate_seeds(
-                    trainer, eval_env, state.policy(), jax.random.fold_in(eval_key, step)))
-                for seed, row in enumerate(rows):
-                    row.update({k: float(result[k][seed]) for k in evaluation.EVAL_KEYS})
-                evals.append({"env_steps": step,
-                              **{k: result[k].tolist() for k in evaluation.EVAL_KEYS}})
-            logger.log(step, rows)
-            if last or Schedule._crossed(schedule.checkpoint_every, before, step):
+            evaluated = last or Schedule._crossed(schedule.eval_every, before, step)
+            if evaluated:
+                evaluator.start(state, jax.random.fold_in(eval_key, step), step)
+            if last:
+                evaluator.flush()
+            waiting.append((step, rows, evaluated))
+            results.update(evaluator.completed())
+            log_ready()
+            if checkpoint_due is None and (
+                    last or Schedule._crossed(schedule.checkpoint_every, before, step)):
+                checkpoint_due = step
+            if checkpoint_due is not None and waiting and step - checkpoint_due >= defer_limit:
+                evaluator.flush()
+                results.update(evaluator.completed())
+                log_ready()
+            if checkpoint_due is not None and not waiting:
                 ckpts.save(step, state if schedule.checkpoint_env_state
                            else state.replace(env_state=None))
+                checkpoint_due = None
             progress.update(step, _finite_mean(last_return))
     finally:
         progress.close()
@@ -226,6 +400,10 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     summary["wall_s_this_process"] = round(time.perf_counter() - started, 1)
     write_json(summary_path, summary)
     return summary
+
+
+def env_episode_length(env) -> int:
+    return (env.envs if isinstance(env, PerSeed) else env).episode_length
 
 
 def _evaluations(rows: list[dict]) -> list[dict]:

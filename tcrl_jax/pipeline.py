@@ -72,7 +72,8 @@ def _schedule(config: config_lib.Config, ppo_config: PPOConfig,
     return loop.Schedule(ppo_config.num_collects,
                          config.steps_per_log // source_steps_per_collect,
                          ppo_config.steps_per_collect, config.eval_every,
-                         config.checkpoint_every, config.checkpoint_env_state)
+                         config.checkpoint_every, config.checkpoint_env_state,
+                         config.eval_alongside())
 
 
 def _eval_env(config: config_lib.Config, domain) -> batched.BatchedEnv:

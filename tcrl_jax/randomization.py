@@ -106,7 +106,7 @@ def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, polici
     every = min(config.steps_per_log, config.randomization.eval_every or config.steps_per_log)
     schedule = loop.Schedule(budget // spc, max(1, every // spc), spc,
                              config.randomization.eval_every, config.checkpoint_every,
-                             config.checkpoint_env_state)
+                             config.checkpoint_env_state, config.eval_alongside())
     train_key, eval_key = jax.random.split(key)
     return loop.run_stage(stage_dir, f"randomization/{stage_dir.name}", ppo,
                           loop.PerSeed.split(env, per_candidate),

@@ -17,7 +17,6 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from tcrl_jax import evaluation
 from tcrl_jax.agents.networks import FeatureNet, _dense
 from tcrl_jax.agents.ppo import episode_metrics
 from tcrl_jax.agents.trainer import Trainer
@@ -188,11 +187,10 @@ class DQN(Trainer):
 
         return act
 
-    def evaluate(self, env, policy: dict, key: jax.Array) -> dict[str, jax.Array]:
-        """`evaluation.evaluate`: greedy, and ε-greedy at the final exploration rate."""
+    def evaluation_policies(self, policy: dict):
+        """(greedy, ε-greedy at the final exploration rate) of `policy`."""
         params = policy["params"]
-        return evaluation.evaluate(env, self.greedy(params),
-                                   self.epsilon_greedy(params, self.config.epsilon_end), key)
+        return self.greedy(params), self.epsilon_greedy(params, self.config.epsilon_end)
 
     def loss(self, params, target_params, batch: dict):
         loss, _ = td_loss(self.q_network, params, target_params, batch, self.config.gamma)

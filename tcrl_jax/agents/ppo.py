@@ -16,7 +16,6 @@ import optax
 from flax import struct
 
 from tcrl_jax.agents import networks
-from tcrl_jax import evaluation
 from tcrl_jax.agents.normalize import RewardScaler, RunningStats
 from tcrl_jax.agents.trainer import Trainer
 
@@ -195,11 +194,11 @@ class PPO(Trainer):
 
         return act
 
-    def evaluate(self, env, policy: dict, key: jax.Array) -> dict[str, jax.Array]:
-        """`evaluation.evaluate` of `policy` (a state's `policy()`): mean and samples."""
+    def evaluation_policies(self, policy: dict):
+        """(deterministic, stochastic) of `policy` (a state's `policy()`): the mean, samples."""
         params, obs_stats = policy["params"], policy["obs_stats"]
-        return evaluation.evaluate(env, self.policy(params, obs_stats, deterministic=True),
-                                   self.policy(params, obs_stats), key)
+        return (self.policy(params, obs_stats, deterministic=True),
+                self.policy(params, obs_stats))
 
     def loss(self, params, batch: dict):
         """PPO loss on a minibatch of normalized observations; returns (loss, metrics)."""

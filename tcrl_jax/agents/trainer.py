@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import jax
 
+from tcrl_jax import evaluation
+
 
 class StaticByKey:
     """A static argument of jitted functions: objects of one type with equal `_key()`
@@ -23,11 +25,24 @@ class Trainer(StaticByKey):
     """Trainers with equal settings (`_key()`) share one compiled program."""
 
     def evaluation_key(self):
-        """What `evaluate` depends on; see `Evaluation`."""
+        """What `evaluation_policies` depends on; see `Evaluation`."""
         return self._key()
 
     def init_policy(self, key: jax.Array) -> dict:
         raise NotImplementedError
+
+    def evaluation_policies(self, policy: dict):
+        """(deterministic, stochastic) `(obs, key) -> action` of `policy`."""
+        raise NotImplementedError
+
+    def evaluate(self, env, policy: dict, key: jax.Array) -> dict[str, jax.Array]:
+        """`evaluation.evaluate` of `policy` (a state's `policy()`)."""
+        return evaluation.evaluate(env, *self.evaluation_policies(policy), key)
+
+    def acting(self, num_envs: int) -> evaluation.Acting:
+        """What an evaluation on `num_envs` environments does with a policy snapshot."""
+        return lambda policy: evaluation.mixed_policy(*self.evaluation_policies(policy),
+                                                      num_envs)
 
     def policy_template(self) -> dict:
         """The shapes of `init_policy`'s result, without computing it."""
@@ -44,4 +59,4 @@ class Evaluation(StaticByKey):
         self.trainer = trainer
 
     def _key(self):
-        return type(self.trainer).evaluate, self.trainer.evaluation_key()
+        return type(self.trainer).evaluation_policies, self.trainer.evaluation_key()

@@ -134,19 +134,40 @@ class BatchedEnv:
         not per step); an environment that ends two episodes within one rollout
         restarts the second time from the same draw.
         """
-        reset_key, key = jax.random.split(key)
+        reset_key, step_keys = self.step_keys(key, num_steps)
         reset_state = self.reset(reset_key)
 
         def step(state, step_key):
             return self.step(state, policy(state.obs, step_key), reset_state)
 
-        return step, jax.random.split(key, num_steps)
+        return step, step_keys
+
+    @staticmethod
+    def step_keys(key: jax.Array, num_steps: int) -> tuple[jax.Array, jax.Array]:
+        """(the key of the rollout's reset states, its `num_steps` step keys) from `key`."""
+        reset_key, key = jax.random.split(key)
+        return reset_key, jax.random.split(key, num_steps)
 
     def rollout(self, state: EnvState, key: jax.Array, policy: Policy,
                 num_steps: int) -> tuple[EnvState, Transition]:
         """`num_steps` steps as one `lax.scan`; transitions are [num_steps, num_envs]."""
         step, step_keys = self.policy_steps(key, policy, num_steps)
         return jax.lax.scan(step, state, step_keys)
+
+    def joined(self, other: "BatchedEnv") -> "BatchedEnv":
+        """This batch's environments, then `other`'s (one robot, one episode length),
+        as one batch: one vmapped step advances both."""
+        if self.episode_length != other.episode_length:
+            raise ValueError(f"episode lengths {self.episode_length} and "
+                             f"{other.episode_length} cannot share a batch")
+        index = jnp.concatenate([self.domain_index,
+                                 other.domain_index + self.batch.num_domains])
+        return BatchedEnv(physics.concat_batches(self.batch, other.batch), index,
+                          self.episode_length)
+
+    def tiled(self, copies: int) -> "BatchedEnv":
+        """These environments repeated `copies` times, in one batch."""
+        return self.replace(domain_index=jnp.tile(self.domain_index, copies))
 
 
 def make_env(domains: Sequence[Domain], envs_per_domain: Sequence[int] | int = 1,

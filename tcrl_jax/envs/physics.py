@@ -116,6 +116,24 @@ class DomainBatch:
         return self.model(), in_axes
 
 
+def concat_batches(first: DomainBatch, second: DomainBatch) -> DomainBatch:
+    """`first`'s domains, then `second`'s, in one batch; a leaf that only one of them
+    varies is the environment's own in the other's domains."""
+    if first.robot != second.robot:
+        raise ValueError(f"domains of {first.robot} and {second.robot} cannot share a batch")
+    paths, env_leaves, _ = _env_system(first.robot)
+    own = dict(zip(paths, env_leaves))
+
+    def per_domain(batch: DomainBatch, path: str) -> jax.Array:
+        if path in batch.leaves:
+            return batch.leaves[path]
+        return jnp.broadcast_to(own[path], (batch.num_domains, *np.shape(own[path])))
+
+    leaves = {path: jnp.concatenate([per_domain(first, path), per_domain(second, path)])
+              for path in sorted({*first.leaves, *second.leaves})}
+    return DomainBatch(leaves, first.robot, first.num_domains + second.num_domains)
+
+
 def build_batch(domains: Sequence[Domain]) -> DomainBatch:
     """One `DomainBatch` from domains of one robot (host-side; before any jit)."""
     if not domains:
