@@ -64,6 +64,20 @@ def test_batched_rollout_equals_single_domain_rollouts(mixed_run):
                                        rtol=1e-4, atol=1e-4, err_msg=f"{field}, domain {index}")
 
 
+def test_joined_environments_step_as_the_batch_of_all_their_domains(mixed_run):
+    env, keys, actions, transitions = mixed_run
+    joined = batched.make_env(DOMAINS[:2], 1, env.episode_length).joined(
+        batched.make_env(DOMAINS[2:], 1, env.episode_length))
+    np.testing.assert_array_equal(joined.domain_index, env.domain_index)
+    again = run_fixed_actions(joined, keys, actions)
+    for got, expected in zip(jax.tree.leaves(again), jax.tree.leaves(transitions)):
+        np.testing.assert_array_equal(got, expected)
+    tiled = batched.make_env(DOMAINS[:2], 1).tiled(3)
+    assert np.asarray(tiled.domain_index).tolist() == [0, 1] * 3
+    with pytest.raises(ValueError, match="episode lengths 10000 and 25"):
+        env.joined(batched.make_env(DOMAINS[:1], 1, 25))
+
+
 def test_auto_reset_keeps_termination_truncation_and_returns():
     env = batched.make_mixed_env(DOMAINS[0], DOMAINS[1:], num_source_envs=4,
                                  envs_per_unauthorized_domain=2, episode_length=25)

@@ -56,6 +56,8 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
     (["algo=sac"], "algo='sac' is not known.*ppo"),
     (["seeds=0"], "seeds=0 must be >= 1"),
     (["eval_every=-1"], "eval_every=-1 must be >= 0"),
+    (["eval_mode=async"], "eval_mode='async'; allowed: \\['auto', 'alongside', 'separate'\\]"),
+    (["env=maze", "eval_mode=alongside"], "env=maze evaluates separately"),
     (["steps_per_log=3000"], "steps_per_log=3000 must be a positive multiple"),
     (["resume=/nonexistent/run"], "resume=/nonexistent/run: no such run folder"),
     (["resume=/tmp", "seed=1"], "takes no other keys"),
@@ -103,3 +105,15 @@ def test_module_entry_point_runs():
     result = subprocess.run([sys.executable, "-m", "tcrl_jax.train", "--help"],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0 and "env=NAME" in result.stdout
+
+
+def test_eval_mode_auto_evaluates_alongside_only_on_an_accelerator(monkeypatch):
+    import jax
+
+    parse = config_lib.parse_overrides
+    assert not parse(["env=hopper"]).eval_alongside()  # these tests run on the CPU
+    assert parse(["env=hopper", "eval_mode=alongside"]).eval_alongside()
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert parse(["env=hopper"]).eval_alongside()
+    assert not parse(["env=hopper", "eval_mode=separate"]).eval_alongside()
+    assert not parse(["env=maze"]).eval_alongside()

@@ -24,10 +24,11 @@ def meta(num_seeds=1, hidden=(16, 16), robot="point"):
     return checkpoint.CheckpointMeta(robot, 2, 1, hidden, num_seeds, "ppo")
 
 
-def run(stage_dir, num_seeds=1, seed=0, policy=None, eval_every=128, env_state=True):
+def run(stage_dir, num_seeds=1, seed=0, policy=None, eval_every=128, env_state=True,
+        alongside=False):
     ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
     schedule = loop.Schedule(CONFIG.num_collects, 2, CONFIG.steps_per_collect, eval_every, 128,
-                             env_state)
+                             env_state, alongside)
     keys, eval_key = loop.keys_for_seeds(seed, num_seeds)
     return loop.run_stage(stage_dir, "test", ppo, ENV, EVAL_ENV, schedule, meta(num_seeds),
                           keys, eval_key, policy)
@@ -297,3 +298,77 @@ def test_progress_line_says_when_its_steps_are_each_of_several_agents():
     assert lines[1].startswith("[source] 200/1,000 steps  return") and "each" not in lines[1]
     assert lines[3].startswith("[source] 200/1,000 steps × 3  return")
     assert "steps/s each" in lines[3]
+
+
+def test_evaluations_alongside_training_equal_separate_ones(tmp_path):
+    """Same rows, same evaluations; an evaluation episode (20 steps) outlasts a call (16
+    steps), so results come in calls later and checkpoints wait for them."""
+    separate = run(tmp_path / "separate", num_seeds=2)
+    saved = []
+    original_save = checkpoint.Checkpoints.save
+
+    def recording_save(self, step, state):
+        saved.append((step, [int(r["env_steps"]) for r in read_rows(tmp_path / "alongside")]))
+        original_save(self, step, state)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(checkpoint.Checkpoints, "save", recording_save)
+        alongside = run(tmp_path / "alongside", num_seeds=2, alongside=True)
+    assert read_rows(tmp_path / "alongside") == read_rows(tmp_path / "separate")
+    assert alongside["evaluations"] == separate["evaluations"]
+    assert len(alongside["evaluations"]) == 4
+    # Due every 128 steps; each written once every row up to its step is logged.
+    assert [step for step, _ in saved] == [384, 512]
+    for step, logged in saved:
+        assert logged[-2:] == [step, step]  # both seeds' rows
+
+
+def test_stopped_and_resumed_run_alongside_equals_an_uninterrupted_one(tmp_path, monkeypatch):
+    through = run(tmp_path / "through", alongside=True)
+    original_log = logging.MetricsLogger.log
+    calls = {"n": 0}
+
+    def crash_on_fourth_log(self, step, rows):
+        calls["n"] += 1
+        if calls["n"] == 4:  # after the checkpoint at 384
+            raise KeyboardInterrupt("simulated kill")
+        original_log(self, step, rows)
+
+    monkeypatch.setattr(logging.MetricsLogger, "log", crash_on_fourth_log)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "stopped", alongside=True)
+    monkeypatch.setattr(logging.MetricsLogger, "log", original_log)
+    assert [int(r["env_steps"]) for r in read_rows(tmp_path / "stopped")] == [128, 256, 384]
+    resumed = run(tmp_path / "stopped", alongside=True)
+    assert read_rows(tmp_path / "stopped") == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
+
+
+def test_evaluator_alongside_waits_for_episodes_and_frees_a_slot_when_all_are_busy():
+    ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
+    keys, eval_key = loop.keys_for_seeds(0, 2)
+    first = loop.init_seeds(ppo, ENV, keys)
+    alongside = loop.EvaluationsAlongside(ppo, EVAL_ENV, first.policy(), num_slots=1)
+    alongside.start(first, jax.random.fold_in(eval_key, 1), 1)
+    second, _ = alongside.train(ENV, first, 1)  # 8 of the episode's 20 steps
+    assert alongside.completed() == {} and alongside.in_progress
+    alongside.start(second, jax.random.fold_in(eval_key, 2), 2)  # the first runs to its end
+    alongside.flush()
+    got = alongside.completed()
+    assert sorted(got) == [1, 2] and not alongside.in_progress
+    for step, state in ((1, first), (2, second)):
+        expected = loop.evaluate_seeds(ppo, EVAL_ENV, state.policy(),
+                                       jax.random.fold_in(eval_key, step))
+        for key in evaluation.EVAL_KEYS + ("eval_returns",):
+            np.testing.assert_allclose(got[step][key], expected[key], rtol=1e-6)
+    # Training is the same as without the evaluations beside it.
+    plain, _ = loop.train_chunk(ppo, ENV, first, 1)
+    for a, b in zip(jax.tree.leaves(plain.params), jax.tree.leaves(second.params)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_evaluation_slots_cover_the_evaluations_started_during_one_episode():
+    schedule = loop.Schedule(100, 3, 65536, 196_608, 0)
+    assert loop.evaluation_slots(schedule, 2048, 1000) == 12  # screening, preset=fast
+    assert loop.evaluation_slots(loop.Schedule(305, 5, 65536, 2_000_000, 0), 2048, 1000) == 3
+    assert loop.evaluation_slots(loop.Schedule(8, 2, 64, 0, 0), 8, 20) == 2  # only at the end

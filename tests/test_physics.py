@@ -70,3 +70,19 @@ def test_domains_of_two_robots_cannot_share_a_batch():
         physics.build_batch([Domain("hopper"), Domain("walker2d")])
     with pytest.raises(ValueError, match="at least one domain"):
         physics.build_batch([])
+
+
+def test_concatenated_batches_equal_the_batch_of_all_their_domains():
+    first = [Domain("hopper"), Domain.parse("hopper", "mass.torso=2.0")]
+    second = [Domain.parse("hopper", "size.thigh_geom=0.10"),
+              Domain.parse("hopper", "friction.foot_geom=0.4")]
+    joined = physics.concat_batches(physics.build_batch(first), physics.build_batch(second))
+    whole = physics.build_batch(first + second)
+    assert joined.num_domains == 4 and sorted(joined.leaves) == sorted(whole.leaves)
+    for path, leaf in whole.leaves.items():
+        np.testing.assert_array_equal(joined.leaves[path], leaf, err_msg=path)
+    assert physics.concat_batches(physics.build_batch([Domain("hopper")]),
+                                  physics.build_batch([Domain("hopper")])).leaves == {}
+    with pytest.raises(ValueError, match="walker2d"):
+        physics.concat_batches(physics.build_batch(first),
+                               physics.build_batch([Domain("walker2d")]))
