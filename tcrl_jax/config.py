@@ -199,7 +199,8 @@ class Config:
     # environments costs what one of dozens does; the results, the same, come once
     # their episodes end, and a checkpoint waits for them). separate: each on its own
     # after the call that reaches its step (on a CPU every environment costs its
-    # share). auto: alongside on an accelerator, separate on a CPU and for env=maze.
+    # share). auto: alongside on one accelerator; separate on a CPU, on several
+    # devices (which split the training environments) and for env=maze.
     eval_mode: str = "auto"
     # Checkpoint the whole training state likewise (and at the end).
     checkpoint_every: int = 150_000
@@ -414,7 +415,10 @@ class Config:
         if self.eval_mode == "auto":
             import jax
 
-            return self.env.name != MAZE and jax.default_backend() != "cpu"
+            # Several devices split the training environments but not the evaluation
+            # ones: joining them would move data between devices at every step.
+            return (self.env.name != MAZE and jax.default_backend() != "cpu"
+                    and jax.device_count() == 1)
         return self.eval_mode == "alongside"
 
     def unauthorized_domains(self) -> list[domains_lib.Domain] | None:

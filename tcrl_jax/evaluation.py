@@ -164,11 +164,14 @@ class InFlight:
     def advance(self, transition) -> "InFlight":
         """After one step of every slot (`transition` leaves [slots, envs, ...])."""
         counting = (self.t < self.episode_length)[:, None]
-        return self.replace(t=self.t + 1, episodes=self.episodes.record(transition, counting))
+        return self.replace(t=jnp.minimum(self.t + 1, self.episode_length),
+                            episodes=self.episodes.record(transition, counting))
 
-    def flush(self, env, acting: Acting) -> "InFlight":
-        """Every slot stepped on its own (`env`: one slot's environments) until all are
-        complete: the rest of the evaluations, at a separate evaluation's cost."""
+    def flush(self, env, acting: Acting, slots: jax.Array | None = None) -> "InFlight":
+        """Every slot stepped on its own (`env`: one slot's environments) until those in
+        `slots` ([slots] bool; default all) are complete: the rest of those evaluations,
+        at a separate evaluation's cost (the other slots advance with them)."""
+        slots = jnp.ones(self.num_slots, bool) if slots is None else slots
         tiled = env.tiled(self.num_slots)
 
         def advance(flight: InFlight) -> InFlight:
@@ -178,7 +181,7 @@ class InFlight:
             return flight.advance(_split_slots(transition, flight.num_slots)).replace(
                 env_state=_split_slots(state, flight.num_slots))
 
-        return jax.lax.while_loop(lambda f: ~f.complete().all(), advance, self)
+        return jax.lax.while_loop(lambda f: ~(f.complete() | ~slots).all(), advance, self)
 
 
 # Sizes spelled out, not -1: some physics leaves have a dimension of 0.

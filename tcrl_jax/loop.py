@@ -164,9 +164,10 @@ def _start_flights(eval_env, in_flight, slot, policy, key, batching: str | None 
                          (in_flight, policy, keys), batching)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3))
-def _flush_flights(evaluator: Evaluation, eval_env, in_flight, batching: str | None = None):
-    return _map_with_env(lambda e, f: f.flush(e, evaluator.trainer.acting(e.num_envs)),
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _flush_flights(evaluator: Evaluation, eval_env, in_flight, slots,
+                   batching: str | None = None):
+    return _map_with_env(lambda e, f: f.flush(e, evaluator.trainer.acting(e.num_envs), slots),
                          eval_env, (in_flight,), batching)
 
 
@@ -219,11 +220,13 @@ class EvaluationsAlongside(SeparateEvaluations):
         return state, metrics
 
     def start(self, state, key: jax.Array, step: int) -> None:
+        self._collect()
         free = [s for s in range(self.num_slots) if s not in self._started]
-        if not free:
-            self.flush()
-            free = list(range(self.num_slots))
-        self.in_flight = _start_flights(self.eval_env, self.in_flight, jnp.int32(free[0]),
+        if not free:  # the oldest runs to its end on its own (the others step with it)
+            oldest = min(self._started, key=self._started.get)
+            self._finish(np.arange(self.num_slots) == oldest)
+            free = [oldest]
+        self.in_flight = _start_flights(self.eval_env, self.in_flight, np.int32(free[0]),
                                         state.policy(), key)
         self._started[free[0]] = step
 
@@ -243,9 +246,13 @@ class EvaluationsAlongside(SeparateEvaluations):
 
     def flush(self) -> None:
         if self._started:
-            self.in_flight = _flush_flights(Evaluation(self.trainer), self.eval_env,
-                                            self.in_flight)
-            self._collect()
+            self._finish(np.ones(self.num_slots, bool))
+
+    def _finish(self, slots: np.ndarray) -> None:
+        """Step the evaluations on their own until those in `slots` [num_slots] are complete."""
+        self.in_flight = _flush_flights(Evaluation(self.trainer), self.eval_env, self.in_flight,
+                                        slots)
+        self._collect()
 
     @property
     def in_progress(self) -> bool:
@@ -339,7 +346,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
         last_return[:] = [r["episode_return"] for r in logger.previous_rows()[-num_seeds:]]
     if schedule.eval_alongside:
         evaluator = EvaluationsAlongside(trainer, eval_env, state.policy(), evaluation_slots(
-            schedule, envs_per_agent(eval_env), env_episode_length(eval_env)))
+            schedule, envs_per_agent(env), env_episode_length(eval_env)))
         # A checkpoint waits for the evaluations in progress (the rows before it must
         # be logged), but no longer than one evaluation episode of training.
         defer_limit = env_episode_length(eval_env) * envs_per_agent(env)

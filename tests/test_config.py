@@ -107,7 +107,7 @@ def test_module_entry_point_runs():
     assert result.returncode == 0 and "env=NAME" in result.stdout
 
 
-def test_eval_mode_auto_evaluates_alongside_only_on_an_accelerator(monkeypatch):
+def test_eval_mode_auto_evaluates_alongside_only_on_one_accelerator(monkeypatch):
     import jax
 
     parse = config_lib.parse_overrides
@@ -117,3 +117,5 @@ def test_eval_mode_auto_evaluates_alongside_only_on_an_accelerator(monkeypatch):
     assert parse(["env=hopper"]).eval_alongside()
     assert not parse(["env=hopper", "eval_mode=separate"]).eval_alongside()
     assert not parse(["env=maze"]).eval_alongside()
+    monkeypatch.setattr(jax, "device_count", lambda: 2)  # devices split the training envs
+    assert not parse(["env=hopper"]).eval_alongside()

@@ -39,6 +39,23 @@ def read_rows(stage_dir):
         return list(csv.DictReader(handle))
 
 
+def run_killed_at_log(monkeypatch, kill_at: int, stage_dir, **kwargs) -> None:
+    """`run`, killed (a KeyboardInterrupt) as it logs its `kill_at`-th row."""
+    original_log = logging.MetricsLogger.log
+    calls = {"n": 0}
+
+    def crash(self, step, rows):
+        calls["n"] += 1
+        if calls["n"] == kill_at:
+            raise KeyboardInterrupt("simulated kill")
+        original_log(self, step, rows)
+
+    monkeypatch.setattr(logging.MetricsLogger, "log", crash)
+    with pytest.raises(KeyboardInterrupt):
+        run(stage_dir, **kwargs)
+    monkeypatch.setattr(logging.MetricsLogger, "log", original_log)
+
+
 def test_checkpoint_round_trip_restores_every_leaf(tmp_path):
     ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
     keys, _ = loop.keys_for_seeds(3, 2)
@@ -58,19 +75,8 @@ def test_checkpoint_round_trip_restores_every_leaf(tmp_path):
 
 def test_stopped_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     through = run(tmp_path / "through")
-    original_log = logging.MetricsLogger.log
-    calls = {"n": 0}
-
-    def crash_on_third_log(self, step, rows):
-        calls["n"] += 1
-        if calls["n"] == 3:  # after the checkpoint at 256 steps, before the one at 384
-            raise KeyboardInterrupt("simulated kill")
-        original_log(self, step, rows)
-
-    monkeypatch.setattr(logging.MetricsLogger, "log", crash_on_third_log)
-    with pytest.raises(KeyboardInterrupt):
-        run(tmp_path / "stopped")
-    monkeypatch.setattr(logging.MetricsLogger, "log", original_log)
+    # After the checkpoint at 256 steps, before the one at 384.
+    run_killed_at_log(monkeypatch, 3, tmp_path / "stopped")
     stopped = tmp_path / "stopped"
     assert not (stopped / loop.SUMMARY).exists()
     assert [int(r["env_steps"]) for r in read_rows(stopped)] == [128, 256]
@@ -86,19 +92,7 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypat
 def test_checkpoints_without_environments_resume_from_fresh_episodes(tmp_path, monkeypatch):
     """checkpoint_env_state=false: the environments' state is not saved; a resumed stage
     restarts them from a reset keyed by the checkpoint's step and trains to the end."""
-    original_log = logging.MetricsLogger.log
-    calls = {"n": 0}
-
-    def crash_on_third_log(self, step, rows):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt("simulated kill")
-        original_log(self, step, rows)
-
-    monkeypatch.setattr(logging.MetricsLogger, "log", crash_on_third_log)
-    with pytest.raises(KeyboardInterrupt):
-        run(tmp_path / "small", env_state=False)
-    monkeypatch.setattr(logging.MetricsLogger, "log", original_log)
+    run_killed_at_log(monkeypatch, 3, tmp_path / "small", env_state=False)
     with_envs = run(tmp_path / "whole")
     saved = json.loads((tmp_path / "small" / "checkpoints" / "meta.json").read_text())
     whole = json.loads((tmp_path / "whole" / "checkpoints" / "meta.json").read_text())
@@ -325,19 +319,7 @@ def test_evaluations_alongside_training_equal_separate_ones(tmp_path):
 
 def test_stopped_and_resumed_run_alongside_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     through = run(tmp_path / "through", alongside=True)
-    original_log = logging.MetricsLogger.log
-    calls = {"n": 0}
-
-    def crash_on_fourth_log(self, step, rows):
-        calls["n"] += 1
-        if calls["n"] == 4:  # after the checkpoint at 384
-            raise KeyboardInterrupt("simulated kill")
-        original_log(self, step, rows)
-
-    monkeypatch.setattr(logging.MetricsLogger, "log", crash_on_fourth_log)
-    with pytest.raises(KeyboardInterrupt):
-        run(tmp_path / "stopped", alongside=True)
-    monkeypatch.setattr(logging.MetricsLogger, "log", original_log)
+    run_killed_at_log(monkeypatch, 4, tmp_path / "stopped", alongside=True)  # after 384's save
     assert [int(r["env_steps"]) for r in read_rows(tmp_path / "stopped")] == [128, 256, 384]
     resumed = run(tmp_path / "stopped", alongside=True)
     assert read_rows(tmp_path / "stopped") == read_rows(tmp_path / "through")
