@@ -4,7 +4,10 @@ A stage trains `num_seeds` independent agents in one compiled program (`vmap` ov
 a leading seed axis; one seed is the same program with an axis of 1), with the
 environments split over every device of the job (`sharding.py`). Each call
 runs `collects_per_call` iterations in one `lax.scan`, then the host writes one
-metrics row per seed, evaluates when due, and checkpoints when due. A stage folder
+metrics row per seed, evaluates when due, and checkpoints when due. Evaluations
+alongside training (`EvaluationsAlongside`) come in calls after their step: a row
+waits for its evaluation, and a due checkpoint (the state of its step) for the rows
+up to its step, so that a resume finds every row before its checkpoint. A stage folder
 with a `summary.json` is finished; one with checkpoints resumes from the latest,
 dropping metrics rows logged after it, so a resumed run writes what an
 uninterrupted one would.
@@ -347,14 +350,14 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     if schedule.eval_alongside:
         evaluator = EvaluationsAlongside(trainer, eval_env, state.policy(), evaluation_slots(
             schedule, envs_per_agent(env), env_episode_length(eval_env)))
-        # A checkpoint waits for the evaluations in progress (the rows before it must
-        # be logged), but no longer than one evaluation episode of training.
-        defer_limit = env_episode_length(eval_env) * envs_per_agent(env)
     else:
-        evaluator, defer_limit = SeparateEvaluations(trainer, eval_env), 0
+        evaluator = SeparateEvaluations(trainer, eval_env)
     results: dict[int, dict] = {}
     waiting: list[tuple[int, list[dict], bool]] = []  # rows not logged yet, in order
-    checkpoint_due: int | None = None
+    # Checkpoints due, (step, state), each written once every row up to its step is
+    # logged (alongside, its evaluation may still be in flight): the oldest, which
+    # is written first, and the newest, which replaces those in between.
+    due: list[tuple[int, Any]] = []
 
     def log_ready() -> None:
         """Log the waiting rows up to the first whose evaluation is still in progress."""
@@ -387,17 +390,14 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             waiting.append((step, rows, evaluated))
             results.update(evaluator.completed())
             log_ready()
-            if checkpoint_due is None and (
-                    last or Schedule._crossed(schedule.checkpoint_every, before, step)):
-                checkpoint_due = step
-            if checkpoint_due is not None and waiting and step - checkpoint_due >= defer_limit:
-                evaluator.flush()
-                results.update(evaluator.completed())
-                log_ready()
-            if checkpoint_due is not None and not waiting:
-                ckpts.save(step, state if schedule.checkpoint_env_state
-                           else state.replace(env_state=None))
-                checkpoint_due = None
+            if last or Schedule._crossed(schedule.checkpoint_every, before, step):
+                due = due[:1] + [(step, state)]
+            ready = [d for d in due if not waiting or d[0] < waiting[0][0]]
+            if ready:
+                ckpt_step, ckpt_state = ready[-1]
+                ckpts.save(ckpt_step, ckpt_state if schedule.checkpoint_env_state
+                           else ckpt_state.replace(env_state=None))
+                due = [d for d in due if d[0] > ckpt_step]
             progress.update(step, _finite_mean(last_return))
     finally:
         progress.close()

@@ -296,7 +296,7 @@ def test_progress_line_says_when_its_steps_are_each_of_several_agents():
 
 def test_evaluations_alongside_training_equal_separate_ones(tmp_path):
     """Same rows, same evaluations; an evaluation episode (20 steps) outlasts a call (16
-    steps), so results come in calls later and checkpoints wait for them."""
+    steps), so results come in calls later and checkpoints wait for their rows."""
     separate = run(tmp_path / "separate", num_seeds=2)
     saved = []
     original_save = checkpoint.Checkpoints.save
@@ -311,15 +311,17 @@ def test_evaluations_alongside_training_equal_separate_ones(tmp_path):
     assert read_rows(tmp_path / "alongside") == read_rows(tmp_path / "separate")
     assert alongside["evaluations"] == separate["evaluations"]
     assert len(alongside["evaluations"]) == 4
-    # Due every 128 steps; each written once every row up to its step is logged.
-    assert [step for step, _ in saved] == [384, 512]
-    for step, logged in saved:
-        assert logged[-2:] == [step, step]  # both seeds' rows
+    # Due every 128 steps, each written (the state of its step) once every row up to its
+    # step is logged: 128 once its evaluation is in, at 384; 256 and 384 give way to the
+    # final one, due while they wait.
+    assert [step for step, _ in saved] == [128, 512]
+    assert saved[0][1] == [128, 128]  # both seeds' rows, and 256's not yet
+    assert saved[1][1] == [s for s in (128, 256, 384, 512) for _ in range(2)]
 
 
 def test_stopped_and_resumed_run_alongside_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     through = run(tmp_path / "through", alongside=True)
-    run_killed_at_log(monkeypatch, 4, tmp_path / "stopped", alongside=True)  # after 384's save
+    run_killed_at_log(monkeypatch, 4, tmp_path / "stopped", alongside=True)  # 128 was saved
     assert [int(r["env_steps"]) for r in read_rows(tmp_path / "stopped")] == [128, 256, 384]
     resumed = run(tmp_path / "stopped", alongside=True)
     assert read_rows(tmp_path / "stopped") == read_rows(tmp_path / "through")

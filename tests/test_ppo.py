@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from point_reach import PointReach
-from tcrl_jax.agents import networks
 from tcrl_jax.agents.normalize import RewardScaler, RunningStats
 from tcrl_jax.agents.ppo import PPO, PPOConfig, gae
 

@@ -11,7 +11,7 @@ import pytest
 from tcrl_jax.agents import networks
 from tcrl_jax.agents.ppo import PPOConfig
 from tcrl_jax.tcrl import terms
-from tcrl_jax.tcrl.trainer import TCRL, AuthorizedData, TCRLConfig
+from tcrl_jax.tcrl.trainer import TCRL, TCRLConfig
 
 
 def mmd_numpy(x, y, num_kernels=5, mul=2.0):
