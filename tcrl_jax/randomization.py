@@ -166,12 +166,13 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
                          "policy_seed": int(picks[i]), "r_source": float(r_source[picks[i]]),
                          **decision}
                 artifact["accepted" if decision["accepted"] else "rejected"].append(entry)
-                curves.append((steps, returns, decision["accepted"]))
+                curves.append((steps, np.asarray(returns) / entry["r_source"],
+                               decision["accepted"]))
             if len(artifact["accepted"]) >= wanted:
                 break
         artifact["complete"] = len(artifact["accepted"]) >= wanted
         if sharding.is_primary():
-            _plot(stage_dir / "screening.png", curves, tau * float(r_source.mean()), threshold)
+            plot_screening(stage_dir / "screening.png", curves, tau, threshold)
     write_json(stage_dir / ARTIFACT, artifact)
     if not artifact["complete"]:
         raise ScreeningError(
@@ -206,20 +207,23 @@ def accepted_domains(run_dir: pathlib.Path, robot: str, count: int) -> list[doma
     return found
 
 
-def _plot(path: pathlib.Path, curves, level: float, threshold: int) -> None:
+def plot_screening(path: pathlib.Path, curves, tau: float, threshold: int) -> None:
+    """Each candidate's evaluation curve (steps, return / r_source of the policy it was
+    fine-tuned from, accepted), against the acceptance level τ and T_threshold."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for steps, returns, accepted in curves:
-        ax.plot(steps, returns, color="tab:green" if accepted else "tab:red", alpha=0.6, lw=1)
-    ax.axhline(level, color="k", ls="--", lw=1, label="τ · r_source (mean over P_model)")
+    for steps, fraction, accepted in curves:
+        ax.plot(steps, fraction, color="tab:green" if accepted else "tab:red", alpha=0.6, lw=1)
+    ax.axhline(tau, color="k", ls="--", lw=1, label=f"τ = {tau:g}")
     ax.axvline(threshold, color="k", ls=":", lw=1, label="T_threshold")
     ax.plot([], [], color="tab:green", label="accepted")
     ax.plot([], [], color="tab:red", label="rejected")
-    ax.set(xlabel="fine-tune env steps", ylabel="evaluation return (deterministic)",
+    ax.set(xlabel="fine-tune env steps",
+           ylabel="evaluation return / r_source of its policy",
            title="Screening fine-tunes (Algorithm 1)")
     ax.legend(fontsize=8)
     fig.tight_layout()
