@@ -208,19 +208,23 @@ class AlongsideState:
 
 @struct.dataclass
 class Alongside:
-    """`train` with evaluations on `evals` (one slot's environments) stepped in the
-    same physics batch. Training sees `train` alone: `rollout` returns the training
-    environments' transitions, through the keys `train.rollout` uses. Both are
-    `BatchedEnv`s, or anything with its `reset`, `step`, `step_keys`, `joined` and
-    `tiled`."""
+    """`train` with evaluations stepped in the same physics batch, `joint`: the training
+    environments, then every slot's evaluation environments. Training sees `train`
+    alone: `rollout` returns the training environments' transitions, through the keys
+    `train.rollout` uses. `BatchedEnv`s, or anything with its `reset`, `step`,
+    `step_keys`, `joined` and `tiled`."""
 
     train: Any
-    evals: Any
+    joint: Any
     acting: Acting = struct.field(pytree_node=False)
 
+    @staticmethod
+    def of(train, evals, num_slots: int, acting: Acting) -> "Alongside":
+        """`train` beside `num_slots` slots of `evals` (one slot's environments)."""
+        return Alongside(train, train.joined(evals.tiled(num_slots)), acting)
+
     def rollout(self, state: AlongsideState, key: jax.Array, policy, num_steps: int):
-        flight, count = state.in_flight, self.train.num_envs
-        joint = self.train.joined(self.evals.tiled(flight.num_slots))
+        flight, count, joint = state.in_flight, self.train.num_envs, self.joint
         reset_key, step_keys = self.train.step_keys(key, num_steps)
         train_reset = self.train.reset(reset_key)
 

@@ -120,6 +120,11 @@ def envs_per_agent(env) -> int:
     return env.envs.domain_index.shape[1] if isinstance(env, PerSeed) else env.num_envs
 
 
+def env_episode_length(env) -> int:
+    """The episode length of `env` (a `PerSeed` env's too)."""
+    return (env.envs if isinstance(env, PerSeed) else env).episode_length
+
+
 @functools.partial(jax.jit, static_argnums=(0, 3, 4))
 def train_chunk(trainer, env, state, num_collects: int, batching: str | None = None):
     """`num_collects` iterations of every seed: (state, metrics [seeds, num_collects])."""
@@ -134,7 +139,9 @@ def train_chunk_alongside(trainer, env, eval_env, state, in_flight: evaluation.I
     (state, in_flight, metrics)."""
 
     def chunk(env, eval_env, state, in_flight):
-        joint = evaluation.Alongside(env, eval_env, trainer.acting(eval_env.num_envs))
+        # Joined once per call, outside the collects' scan.
+        joint = evaluation.Alongside.of(env, eval_env, in_flight.num_slots,
+                                        trainer.acting(eval_env.num_envs))
         state = state.replace(env_state=evaluation.AlongsideState(state.env_state, in_flight))
         state, metrics = trainer.steps(joint, state, num_collects)
         return state.replace(env_state=state.env_state.train), state.env_state.in_flight, metrics
@@ -208,8 +215,8 @@ class SeparateEvaluations:
 
 class EvaluationsAlongside(SeparateEvaluations):
     """Evaluations stepped in the training rollouts' physics batch (`evaluation.
-    Alongside`), up to `num_slots` at once; when none is free, or before a checkpoint
-    that cannot wait, the rest of those in progress run on their own."""
+    Alongside`), up to `num_slots` at once; when none is free, the oldest runs to its
+    end on its own, and at the end of a stage all of them do (`flush`)."""
 
     def __init__(self, trainer, eval_env, policy, num_slots: int):
         super().__init__(trainer, eval_env)
@@ -407,10 +414,6 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     summary["wall_s_this_process"] = round(time.perf_counter() - started, 1)
     write_json(summary_path, summary)
     return summary
-
-
-def env_episode_length(env) -> int:
-    return (env.envs if isinstance(env, PerSeed) else env).episode_length
 
 
 def _evaluations(rows: list[dict]) -> list[dict]:
