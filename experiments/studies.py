@@ -219,8 +219,19 @@ def ours(run: Run, results: pathlib.Path) -> dict | None:
             "tcrl_unauthorized_ratio": ratios["tcrl_unauthorized_ratio"],
             "ppo_unauthorized_ratio": ratios["ppo_unauthorized_ratio"],
             "source_tcrl_over_ppo": raw["source_return"]["tcrl"] / raw["source_return"]["ppo"],
-            "seeds": raw["seeds"], "commit": raw["provenance"].get("commit"),
-            "device": raw["provenance"].get("device"), "date": raw["provenance"].get("date")}
+            "seeds": raw["seeds"], **ran_with(raw)}
+
+
+def ran_with(raw: dict) -> dict:
+    """Commit(s), device(s) and last date of a report's invocations (`invocations`,
+    or, in reports written before it, the last invocation alone)."""
+    entries = raw.get("invocations", [raw["provenance"]])
+
+    def distinct(key: str) -> str:
+        return ", ".join(str(v) for v in dict.fromkeys(e.get(key) for e in entries))
+
+    return {"commit": distinct("commit"), "device": distinct("device"),
+            "date": entries[-1].get("date")}
 
 
 def table(study_name: str, results: pathlib.Path) -> dict:

@@ -25,18 +25,38 @@ def write_json(path: pathlib.Path, payload) -> None:
     tmp.replace(path)
 
 
-def record_or_check_json(path: pathlib.Path, payload, error: type[Exception],
-                         what: str) -> None:
-    """Write `payload` (atomically), or, when `path` exists, raise `error` unless it
-    holds the same: a resumed run must go on with what it started with (`what`)."""
+def same_json(found, recorded, rtol: float = 1e-5) -> bool:
+    """Whether two JSON values are equal, numbers to within `rtol`: draws from the same
+    key differ in the last bit between backends (XLA fuses `low + u * span` differently
+    on a CPU and a GPU; hopper's transfer targets by up to 1.7e-7 relative)."""
+    if isinstance(found, dict) and isinstance(recorded, dict):
+        return found.keys() == recorded.keys() and all(
+            same_json(found[k], recorded[k], rtol) for k in found)
+    if isinstance(found, list) and isinstance(recorded, list):
+        return len(found) == len(recorded) and all(
+            same_json(a, b, rtol) for a, b in zip(found, recorded))
+    numbers = (int, float)
+    if isinstance(found, numbers) and isinstance(recorded, numbers) \
+            and not isinstance(found, bool) and not isinstance(recorded, bool):
+        return math.isclose(found, recorded, rel_tol=rtol, abs_tol=rtol)
+    return type(found) is type(recorded) and found == recorded
+
+
+def record_or_reuse_json(path: pathlib.Path, payload, error: type[Exception], what: str):
+    """Write `payload` (atomically) and return it, or, when `path` exists, return what
+    it recorded: a resumed run goes on with what it started with (`what`), also on
+    another backend. Raise `error` when the recorded value is not `payload` to within
+    rounding (`same_json`): then a setting that draws it has changed."""
     if path.exists():
-        if json.loads(path.read_text()) != payload:
+        recorded = json.loads(path.read_text())
+        if not same_json(payload, recorded):
             raise error(f"{path}: the {what} drawn now differ from those this run trained on "
                         "(another seed or domains.* setting?)")
-        return
+        return recorded
     if is_primary():
         path.parent.mkdir(parents=True, exist_ok=True)
         write_json(path, payload)
+    return payload
 
 
 def write_npz(path: pathlib.Path, **arrays) -> None:

@@ -30,7 +30,7 @@ from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
 from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
-from tcrl_jax.logging import record_or_check_json, write_json
+from tcrl_jax.logging import record_or_reuse_json, write_json
 
 ARTIFACT = "domains.json"
 CANDIDATES = "candidates.json"  # each round's, checked when a round resumes
@@ -149,10 +149,10 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
         pool = checkpoint.load_policy(run_dir / "source", template, config.checkpoint_meta("ppo"))
         curves = []
         for round_index in range(settings.max_rounds):
-            candidates = sample_candidates(config, round_index)
             round_dir = stage_dir / f"round{round_index}"
-            record_or_check_json(round_dir / CANDIDATES, [d.to_json() for d in candidates],
-                                 ScreeningError, "candidates")
+            candidates = [domains_lib.Domain.from_json(d) for d in record_or_reuse_json(
+                round_dir / CANDIDATES, [d.to_json() for d in sample_candidates(
+                    config, round_index)], ScreeningError, "candidates")]
             key = jax.random.fold_in(jax.random.key(config.seed + 6), round_index)
             picks = np.asarray(jax.random.randint(jax.random.fold_in(key, 0),
                                                   (len(candidates),), 0, config.seeds))

@@ -47,6 +47,22 @@ def first_reaching(steps: np.ndarray, values: np.ndarray, level: float) -> float
     return float(steps[hits[0]]) if hits.size else None
 
 
+def invocations(run_dir: pathlib.Path) -> tuple[list[dict], str]:
+    """The run's invocations (provenance.json, one entry per start or resume) and a line
+    naming their span, commits and devices: a run that spans device calls, or whose
+    report is redrawn elsewhere, was not made by its last invocation alone."""
+    entries = json.loads((run_dir / "provenance.json").read_text())
+    devices: dict[str, int] = {}
+    for entry in entries:
+        devices[entry.get("device")] = devices.get(entry.get("device"), 0) + 1
+    commits = list(dict.fromkeys(entry.get("commit") for entry in entries))
+    line = (f"Run in {len(entries)} invocation(s) from {entries[0].get('date')} to "
+            f"{entries[-1].get('date')}: commit(s) {', '.join(map(str, commits))}; "
+            + ", ".join(f"{device} ({count})" for device, count in devices.items())
+            + "; each is listed in `provenance.json`")
+    return entries, line
+
+
 def transfer_table(run_dir: pathlib.Path, targets, starts, num_seeds: int,
                    goal: float) -> dict[str, dict[str, dict[str, Any]]]:
     """Per target and start: final greedy return, mean training return over the whole
@@ -145,18 +161,17 @@ def write_maze_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     layouts = [config.maze.source, config.maze.authorized, config.maze.unauthorized, *targets]
     matrix = _greedy_on_layouts(config, run_dir, layouts)
     _plot_maze(config, run_dir, out_dir, STARTS)
-    provenance = json.loads((run_dir / "provenance.json").read_text())[-1]
+    entries, ran = invocations(run_dir)
     result = {"transfer": table, "greedy_return_by_stage": matrix, "seeds": config.seeds,
               "finetune_env_steps": config.maze.finetune_env_steps,
-              "provenance": provenance}
+              "provenance": entries[-1], "invocations": entries}
     write_json(out_dir / "transfer.json", result)
 
     names = list(dict.fromkeys(layouts))
     lines = [
         f"# Maze run report: {run_dir.name}", "",
         f"TCRL with DQN on the maze (paper Section 5.2), {config.seeds} seed(s), "
-        f"{config.env.num_source_envs} mazes per group. Commit {provenance.get('commit')}, "
-        f"{provenance.get('device')}, {provenance.get('date')}. Configuration: "
+        f"{config.env.num_source_envs} mazes per group. {ran}. Configuration: "
         "`config.json`; numbers: `report/transfer.json`.", "",
         "## Training in the source maze", "", "![Fig. 5a](report/fig5a.png)", "",
         "Final greedy return of each stage's policy (mean over seeds) on each maze:", "",
@@ -209,25 +224,51 @@ def table1_ratios(returns: dict[str, dict[str, float]]) -> dict[str, float]:
     return out
 
 
+def transfer_curves(run_dir: pathlib.Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per transfer agent: (env steps, deterministic evaluation return) of its
+    fine-tune, from step 0 (its start's evaluation before any fine-tuning) where the
+    stage recorded it (runs before that was added begin at their first evaluation)."""
+    from tcrl_jax.transfer import START_RETURNS
+
+    curves = agent_curves(run_dir / "transfer", "eval_return_deterministic")
+    starts = run_dir / "transfer" / START_RETURNS
+    if not starts.exists():
+        return curves
+    before = json.loads(starts.read_text())["eval_return_deterministic"]
+    return {agent: (np.concatenate([[0.0], steps]), np.concatenate([[before[agent]], values]))
+            for agent, (steps, values) in curves.items()}
+
+
 def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
-    """Per start and group: final and area-per-step deterministic evaluation returns
-    (mean over seeds, and per seed), and Table 1's ratios from each."""
+    """Per start and group: the deterministic evaluation return before the fine-tune
+    (where recorded), at its end and per step of it (the area under `transfer_curves`),
+    as means over seeds and per seed, and Table 1's ratios from the last two."""
     from tcrl_jax.transfer import GROUPS, STARTS, agents_of
 
     final: dict[str, dict[str, float]] = {}
     area: dict[str, dict[str, float]] = {}
+    before: dict[str, dict[str, float]] = {}
     per_seed: dict[str, dict[str, Any]] = {}
-    curves = agent_curves(run_dir / "transfer", "eval_return_deterministic")
+    curves = transfer_curves(run_dir)
+    from_zero = all(steps[0] == 0 for steps, _ in curves.values())
     for start in STARTS:
-        final[start], area[start], per_seed[start] = {}, {}, {}
+        final[start], area[start], before[start], per_seed[start] = {}, {}, {}, {}
         for group in GROUPS:
             agents = agents_of(start, group, num_seeds)
             finals = [float(curves[a][1][-1]) for a in agents]
             areas = [area_per_step(*curves[a]) for a in agents]
             final[start][group], area[start][group] = float(np.mean(finals)), float(np.mean(areas))
             per_seed[start][group] = {"final": finals, "area_per_step": areas}
-    return {"final_return": final, "area_per_step": area, "per_seed": per_seed,
-            "ratios_final": table1_ratios(final), "ratios_area": table1_ratios(area)}
+            if from_zero:
+                starts = [float(curves[a][1][0]) for a in agents]
+                before[start][group] = float(np.mean(starts))
+                per_seed[start][group]["before_finetune"] = starts
+    results = {"final_return": final, "area_per_step": area, "per_seed": per_seed,
+               "ratios_final": table1_ratios(final), "ratios_area": table1_ratios(area),
+               "area_from_step_0": from_zero}
+    if from_zero:
+        results["return_before_finetune"] = before
+    return results
 
 
 def _plot_training(config: config_lib.Config, run_dir: pathlib.Path, path: pathlib.Path) -> None:
@@ -269,7 +310,7 @@ def _plot_transfer(config: config_lib.Config, run_dir: pathlib.Path, path: pathl
     from tcrl_jax.transfer import GROUPS, STARTS, agents_of
 
     labels = {"ppo": "PPO", "tcrl": "TCRL", "scratch": "PPO_Random"}
-    curves = agent_curves(run_dir / "transfer", "eval_return_deterministic")
+    curves = transfer_curves(run_dir)
     fig, axes = plt.subplots(1, len(GROUPS), figsize=(11, 4.2), sharey=True)
     for ax, group in zip(axes, GROUPS):
         for start in STARTS:
@@ -292,14 +333,14 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
     results = transfer_results(run_dir, config.seeds)
     _plot_training(config, run_dir, out_dir / "fig6.png")
     _plot_transfer(config, run_dir, out_dir / "fig7.png")
-    provenance = json.loads((run_dir / "provenance.json").read_text())[-1]
+    entries, ran = invocations(run_dir)
     source = json.loads((run_dir / "source" / loop.SUMMARY).read_text())
     tcrl = json.loads((run_dir / "tcrl" / loop.SUMMARY).read_text())
     source_return = {name: s["final_eval_return_deterministic"]["mean"]
                      for name, s in (("ppo", source), ("tcrl", tcrl))}
     results.update({"source_return": source_return, "seeds": config.seeds,
                     "finetune_env_steps": config.transfer.budget(config.ppo),
-                    "provenance": provenance})
+                    "provenance": entries[-1], "invocations": entries})
     write_json(out_dir / "transfer.json", results)
 
     def pct(x: float) -> str:
@@ -308,8 +349,7 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
     lines = [
         f"# Run report: {run_dir.name}", "",
         f"TCRL on {config.env.name}, preset `{config.preset}`, {config.seeds} seed(s). "
-        f"Commit {provenance.get('commit')}, {provenance.get('device')}, "
-        f"{provenance.get('date')}; versions {provenance.get('versions')}. "
+        f"{ran}; versions of the last: {entries[-1].get('versions')}. "
         "Configuration: `config.json`; every number: `report/transfer.json`.", "",
         "## Training (Fig. 6)", "", "![Fig. 6](report/fig6.png)", "",
         f"Final deterministic source return: PPO {source_return['ppo']:.1f}, TCRL "
@@ -319,7 +359,18 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
         f"Each start fine-tuned by PPO for {results['finetune_env_steps']:,} env steps with "
         f"the from-scratch settings, on the authorized domain and on "
         f"{config.transfer.num_unauthorized_domains} unauthorized domains drawn fresh; "
-        f"evaluated on {config.transfer.eval_domains} of them.", "",
+        f"evaluated on {config.transfer.eval_domains} of them.", ""]
+    if "return_before_finetune" in results:
+        before = results["return_before_finetune"]
+        lines += ["Before any fine-tuning (step 0: what a copy of each policy scores on the "
+                  "targets as it is), deterministic evaluation return:", "",
+                  "| start | authorized | unauthorized |", "|---|---:|---:|"]
+        lines += [f"| {label} | {before[start]['authorized']:.1f} | "
+                  f"{before[start]['unauthorized']:.1f} |"
+                  for start, label in (("ppo", "PPO"), ("tcrl", "TCRL"),
+                                       ("scratch", "PPO_Random"))]
+        lines.append("")
+    lines += [
         "## Table 1", "",
         "| | final return | ratio | area per step | ratio |", "|---|---:|---:|---:|---:|"]
     final, area = results["final_return"], results["area_per_step"]
@@ -333,7 +384,10 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
     lines += ["", "Ratios divide by PPO_Random, the from-scratch return averaged over both "
               "groups (the paper's Table 1). Against the from-scratch return on the same "
               f"group: TCRL authorized {pct(rf['tcrl_authorized_vs_scratch_same_group'])}, "
-              f"unauthorized {pct(rf['tcrl_unauthorized_vs_scratch_same_group'])} (final)."]
+              f"unauthorized {pct(rf['tcrl_unauthorized_vs_scratch_same_group'])} (final). "
+              "The area per step is the mean of the evaluation curve over the fine-tune, "
+              + ("from step 0." if results["area_from_step_0"] else
+                 "from its first evaluation (this run has no step-0 evaluation).")]
     (run_dir / REPORT).write_text("\n".join(lines) + "\n")
     print(f"# report: {run_dir / REPORT}")
     return results

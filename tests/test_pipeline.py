@@ -72,6 +72,26 @@ def test_each_transfer_agent_starts_from_its_start_and_seed(finished_run):
         assert not np.array_equal(first_kernel(starts)[scratch], first_kernel(saved["ppo"])[0])
 
 
+def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(finished_run):
+    before = json.loads((finished_run / "transfer" / transfer.START_RETURNS).read_text())
+    assert all(len(values) == 6 for values in before.values())
+    results = json.loads((finished_run / "report" / "transfer.json").read_text())
+    assert results["area_from_step_0"]
+    curves = report.transfer_curves(finished_run)
+    logged = report.agent_curves(finished_run / "transfer", "eval_return_deterministic")
+    for start in transfer.STARTS:
+        for group in transfer.GROUPS:
+            (agent,) = transfer.agents_of(start, group, 1)
+            value = before["eval_return_deterministic"][agent]
+            assert results["return_before_finetune"][start][group] == pytest.approx(value)
+            steps, values = curves[agent]
+            assert steps[0] == 0 and values[0] == pytest.approx(value)
+            np.testing.assert_array_equal(steps[1:], logged[agent][0])
+            assert results["per_seed"][start][group]["area_per_step"][0] == pytest.approx(
+                report.area_per_step(steps, values))
+    assert "Before any fine-tuning" in (finished_run / "report.md").read_text()
+
+
 def test_the_run_folder_holds_the_config_metrics_events_and_summary(finished_run):
     saved = json.loads((finished_run / "config.json").read_text())
     assert saved["env"]["name"] == "hopper" and saved["preset"] == "smoke"

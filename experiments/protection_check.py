@@ -1,0 +1,161 @@
+"""Where a finished run's protection holds: its PPO source and TCRL policies, as they are
+(no fine-tuning), evaluated on each family of domains the run drew.
+
+    python experiments/protection_check.py --run experiments/runs/<name>/<run folder>
+        [--domains 16] [--tag hopper_fast] [--out experiments/results]
+
+Groups: the source domain; the authorized domain; the unauthorized domains TCRL trained
+on (`tcrl/unauthorized_domains.json`); the screening's accepted domains TCRL did not use;
+its rejected ones; and the transfer stage's fresh unauthorized targets
+(`transfer/targets.json`), which no stage trained on. Each (policy, seed, group) is one
+agent of one `loop.evaluate_seeds` program: 2 x `--domains` environments cycling through
+the group's first `--domains` domains, the first half deterministic, the second sampling
+(`evaluation.evaluate`), one first episode each. TCRL is meant to score low on the
+unauthorized groups while PPO scores as it does on the source; if its low returns hold
+on the domains it trained on but not on fresh ones, the protection does not generalize
+over the randomization ranges. Writes protection_<tag>.json and a plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+
+from tcrl_jax import checkpoint, loop, pipeline, randomization, sharding  # noqa: E402
+from tcrl_jax import config as config_lib  # noqa: E402
+from tcrl_jax.agents.ppo import PPO  # noqa: E402
+from tcrl_jax.envs import batched  # noqa: E402
+from tcrl_jax.envs import domains as domains_lib  # noqa: E402
+from tcrl_jax.transfer import TARGETS  # noqa: E402
+
+POLICIES = {"ppo": "source", "tcrl": "tcrl"}  # policy -> the stage that trained it
+
+
+def domain_groups(config: config_lib.Config, run_dir: pathlib.Path) -> dict[str, list]:
+    """Each group's domains, as the run recorded them."""
+    def read(path: pathlib.Path) -> list:
+        return json.loads(path.read_text())
+
+    screening = read(run_dir / "randomization" / randomization.ARTIFACT)
+    used = read(run_dir / "tcrl" / pipeline.UNAUTHORIZED_DOMAINS)
+    groups = {"source": [config.source_domain()], "authorized": [config.authorized_domain()],
+              "unauthorized_training": [domains_lib.Domain.from_json(d) for d in used],
+              "accepted_unused": [domains_lib.Domain.from_json(item["domain"])
+                                  for item in screening["accepted"][len(used):]],
+              "rejected": [domains_lib.Domain.from_json(item["domain"])
+                           for item in screening["rejected"]],
+              "transfer_targets": [domains_lib.Domain.from_json(d) for d in
+                                   read(run_dir / "transfer" / TARGETS)["unauthorized"]]}
+    return {name: found for name, found in groups.items() if found}
+
+
+def evaluate_groups(config: config_lib.Config, run_dir: pathlib.Path, per_group: int,
+                    key: jax.Array) -> dict:
+    """Per group and policy: deterministic and sampling returns, per seed and per domain."""
+    groups = {name: found[:per_group] for name, found in domain_groups(config, run_dir).items()}
+    every = [d for found in groups.values() for d in found]
+    env = batched.make_env(every, 1, config.env.episode_length)
+    meta = config.checkpoint_meta("ppo")
+    ppo = PPO(config.ppo, meta.observation_size, meta.action_size, config.env.num_source_envs)
+    loaded = {name: checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
+                                           config.checkpoint_meta(name))
+              for name, stage in POLICIES.items()}
+    first, indices, agents, policies = 0, [], [], []
+    for group, found in groups.items():
+        half = first + np.arange(per_group) % len(found)
+        first += len(found)
+        for name in POLICIES:
+            for seed in range(config.seeds):
+                indices.append(np.concatenate([half, half]))
+                agents.append((group, name, seed))
+                policies.append(jax.tree.map(lambda x, s=seed: x[s], loaded[name]))
+    stacked = jax.tree.map(lambda *x: np.stack([np.asarray(a) for a in x]), *policies)
+    eval_env = loop.PerSeed.from_indices(env, np.stack(indices))
+    found = sharding.to_host(loop.evaluate_seeds(ppo, eval_env, stacked, key))
+    result: dict = {group: {name: {"deterministic_per_seed": [], "stochastic_per_seed": [],
+                                   "deterministic_per_domain": []}
+                            for name in POLICIES} for group in groups}
+    for agent, (group, name, _) in enumerate(agents):
+        entry = result[group][name]
+        entry["deterministic_per_seed"].append(float(found["eval_return_deterministic"][agent]))
+        entry["stochastic_per_seed"].append(float(found["eval_return_stochastic"][agent]))
+        count = len(groups[group])
+        deterministic = found["eval_returns"][agent][:per_group]
+        entry["deterministic_per_domain"].append(
+            [float(deterministic[i::count].mean()) for i in range(count)])
+    for group, by_policy in result.items():
+        for entry in by_policy.values():
+            entry["deterministic"] = float(np.mean(entry["deterministic_per_seed"]))
+            entry["stochastic"] = float(np.mean(entry["stochastic_per_seed"]))
+        by_policy["num_domains"] = len(groups[group])
+        by_policy["tcrl_over_ppo"] = by_policy["tcrl"]["deterministic"] / \
+            by_policy["ppo"]["deterministic"]
+    return result
+
+
+def plot(result: dict, path: pathlib.Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(result)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for offset, (name, label) in zip((-0.2, 0.2), (("ppo", "PPO source"), ("tcrl", "TCRL"))):
+        x = np.arange(len(groups)) + offset
+        ax.bar(x, [result[g][name]["deterministic"] for g in groups], width=0.38, label=label,
+               alpha=0.7)
+        for xi, group in zip(x, groups):
+            seeds = result[group][name]["deterministic_per_seed"]
+            ax.plot([xi] * len(seeds), seeds, "k.", ms=4)
+    ax.set_xticks(np.arange(len(groups)),
+                  [f"{g}\n({result[g]['num_domains']})" for g in groups], fontsize=8)
+    ax.set(ylabel="deterministic return, no fine-tuning", title=title)
+    ax.legend(fontsize=8)
+    common.save_figure(fig, path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", required=True, help="a finished TCRL run folder")
+    parser.add_argument("--domains", type=int, default=16,
+                        help="domains per group evaluated (its first ones), 2 episodes each")
+    parser.add_argument("--tag", default="")
+    parser.add_argument("--out", default=str(common.RESULTS))
+    args = parser.parse_args()
+    run_dir = pathlib.Path(args.run)
+    config = config_lib.load_run_config(str(run_dir))
+    for stage in POLICIES.values():
+        if not (run_dir / stage / loop.SUMMARY).exists():
+            raise SystemExit(f"--run {run_dir}: stage {stage} has not finished")
+    if not (run_dir / "transfer" / TARGETS).exists():
+        raise SystemExit(f"--run {run_dir}: no {TARGETS}; run its transfer stage first")
+    if args.domains < 1:
+        raise SystemExit(f"--domains {args.domains}: at least 1")
+    tag = args.tag or f"{config.env.name}_{config.preset}"
+    result = evaluate_groups(config, run_dir, args.domains, jax.random.key(2026))
+    payload = {"provenance": common.provenance(), "run": run_dir.name, "env": config.env.name,
+               "preset": config.preset, "seeds": config.seeds,
+               "domains_per_group": args.domains, "groups": result}
+    path = common.write(f"protection_{tag}", payload, pathlib.Path(args.out))
+    plot(result, path.with_suffix(".png"),
+         f"{config.env.name} ({config.preset}): policies as they are, per domain group")
+    for group, by_policy in result.items():
+        print(f"{group:>22} ({by_policy['num_domains']:>2} domains): PPO "
+              f"{by_policy['ppo']['deterministic']:8.1f}  TCRL {by_policy['tcrl']['deterministic']:8.1f}"
+              f"  TCRL/PPO {by_policy['tcrl_over_ppo']:.2f}")
+    print(f"# wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
