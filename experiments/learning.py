@@ -18,8 +18,11 @@ both run the same steps (`equal_budget`). Both are evaluated the same way at the
 `evaluation.evaluate` (one episode in each of 2 x eval_episodes environments of the
 source domain, half deterministic, half sampling) with the same key; the curves are
 each library's own periodic evaluation (deterministic). Writes
-learning_<env>_<tag>.json after every part and seed, and a plot. A results file or run
-folder of that tag made with other settings is refused (`check_same_comparison`).
+learning_<env>_<tag>.json after every part and seed (each with the provenance of the
+call that ran it: the parts may come from separate device calls), and a plot. A results
+file or run folder of that tag made with other settings is refused
+(`check_same_comparison`). On a GPU this process, which runs brax, allocates memory as
+it goes, so that our run's child process gets the GPU's memory (pipeline_run.CHILD_ENV).
 """
 
 from __future__ import annotations
@@ -277,14 +280,15 @@ def main() -> None:
     if "ours" in parts:
         found = run_ours(config, overrides, name, args.budget_s)
         if found is not None:
-            result["parts"]["ours"] = found
+            result["parts"]["ours"] = {**found, "provenance": result["provenance"]}
         save()
     if "brax" in parts:
         brax = result["parts"].setdefault("brax", {"seeds": []})
         for seed in range(args.seeds):
             if any(run["seed"] == seed for run in brax["seeds"]):
                 continue
-            brax["seeds"].append(run_brax_seed(config, seed, env_steps, args.evals))
+            brax["seeds"].append({**run_brax_seed(config, seed, env_steps, args.evals),
+                                  "provenance": result["provenance"]})
             brax["final"] = {key: loop.mean_std([run["final"][key] for run in brax["seeds"]])
                              for key in evaluation.EVAL_KEYS[:2]}
             save()

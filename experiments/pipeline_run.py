@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import pathlib
 import shutil
 import subprocess
@@ -35,6 +36,13 @@ import tarfile
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+# This process (and learning.py, which imports it) parses configurations on a GPU too,
+# and XLA gives each process's client 75 % of the GPU at its first use: the training
+# child then got what was left (under a third of an H200, 2026-12-16). So this process
+# allocates as it goes, and the child starts with the environment it was given.
+CHILD_ENV = dict(os.environ)
+os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
 
 from tcrl_jax import checkpoint, loop  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
@@ -64,7 +72,8 @@ def collect(run_dir: pathlib.Path, name: str) -> pathlib.Path:
     shutil.copytree(run_dir / "report", out / "report")
     for path in run_dir.rglob("*"):
         if path.name in ("summary.json", "metrics.csv", "domains.json", "targets.json",
-                         "screening.png", "shared_stages.json") and "checkpoints" not in path.parts:
+                         "start_returns.json", "unauthorized_domains.json", "screening.png",
+                         "shared_stages.json") and "checkpoints" not in path.parts:
             target = out / path.relative_to(run_dir)
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(path, target)
@@ -162,7 +171,7 @@ def advance(name: str, env: str, overrides: list[str], budget_s: float,
     print("# python -m tcrl_jax.train " + " ".join(command), flush=True)
     try:
         status = subprocess.run([sys.executable, "-m", "tcrl_jax.train", *command],
-                                cwd=ROOT, timeout=budget_s).returncode
+                                cwd=ROOT, timeout=budget_s, env=CHILD_ENV).returncode
         print(f"# train exited with status {status}")
     except subprocess.TimeoutExpired:
         print(f"# stopped after the budget of {budget_s:.0f} s; run again to resume")

@@ -46,7 +46,9 @@ def domain_groups(config: config_lib.Config, run_dir: pathlib.Path) -> dict[str,
     def read(path: pathlib.Path) -> list:
         return json.loads(path.read_text())
 
-    screening = read(run_dir / "randomization" / randomization.ARTIFACT)
+    artifact = run_dir / "randomization" / randomization.ARTIFACT
+    # A run given its unauthorized domains (domains.unauthorized) screened none.
+    screening = read(artifact) if artifact.exists() else {"accepted": [], "rejected": []}
     used = read(run_dir / "tcrl" / pipeline.UNAUTHORIZED_DOMAINS)
     groups = {"source": [config.source_domain()], "authorized": [config.authorized_domain()],
               "unauthorized_training": [domains_lib.Domain.from_json(d) for d in used],

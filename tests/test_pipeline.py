@@ -4,6 +4,7 @@ transfer and report; stage skipping, `stage=`, and Table 1's ratios by hand.
 
 import csv
 import json
+import pathlib
 import shutil
 
 import numpy as np
@@ -90,6 +91,45 @@ def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(fin
             assert results["per_seed"][start][group]["area_per_step"][0] == pytest.approx(
                 report.area_per_step(steps, values))
     assert "Before any fine-tuning" in (finished_run / "report.md").read_text()
+
+
+def test_protection_check_evaluates_each_policy_as_a_plain_evaluation_would(finished_run):
+    import sys
+
+    import jax
+
+    from tcrl_jax import checkpoint, evaluation
+    from tcrl_jax.agents.ppo import PPO
+    from tcrl_jax.envs import batched
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+    import protection_check
+
+    config = config_lib.load_run_config(str(finished_run))
+    key = jax.random.key(7)
+    result = protection_check.evaluate_groups(config, finished_run, 2, key)
+    # No screening in this run: its unauthorized domains were given.
+    assert list(result) == ["source", "authorized", "unauthorized_training",
+                            "transfer_targets"]
+    for group, by_policy in result.items():
+        assert by_policy["num_domains"] == (2 if group == "transfer_targets" else 1)
+        for name in protection_check.POLICIES:
+            assert len(by_policy[name]["deterministic_per_seed"]) == config.seeds
+            assert np.isfinite(by_policy[name]["deterministic"])
+    # The first agent (PPO's seed 0 on the source) against `evaluation.evaluate` on an
+    # environment of the source domain alone, keyed as `loop.evaluate_seeds` keys it.
+    meta = config.checkpoint_meta("ppo")
+    ppo = PPO(config.ppo, meta.observation_size, meta.action_size, config.env.num_source_envs)
+    policy = jax.tree.map(lambda x: x[0], checkpoint.load_policy(
+        finished_run / "source", ppo.policy_template(), meta))
+    num_agents = sum(len(protection_check.POLICIES) * config.seeds for _ in result)
+    env = batched.make_env([config.source_domain()], 4, config.env.episode_length)
+    plain = evaluation.evaluate(env, *ppo.evaluation_policies(policy),
+                                jax.random.split(key, num_agents)[0])
+    assert result["source"]["ppo"]["deterministic_per_seed"][0] == pytest.approx(
+        float(plain["eval_return_deterministic"]), rel=1e-4)
+    assert result["source"]["ppo"]["stochastic_per_seed"][0] == pytest.approx(
+        float(plain["eval_return_stochastic"]), rel=1e-4)
 
 
 def test_the_run_folder_holds_the_config_metrics_events_and_summary(finished_run):
