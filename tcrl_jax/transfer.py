@@ -9,8 +9,9 @@ environments, one or more each). Evaluations run on the group's first
 `transfer.eval_domains` domains. Every fine-tune (starts x groups x seeds) runs in
 one program, stage `transfer`: agent `agents_of(start, group, seeds)[s]` is seed s of
 that start on that group. Each agent is also evaluated once before its fine-tune
-(`START_RETURNS`, step 0 of its curve): what a thief's copy scores on the target as it is. At the paper's 32 environments per fine-tune MJX is
-latency-bound, so the 3 starts side by side cost little more than one.
+(`START_RETURNS`, step 0 of its curve): what a thief's copy scores on the targets as it
+is. At the paper's 32 environments per fine-tune MJX is latency-bound, so the 3 starts
+side by side cost little more than one.
 """
 
 from __future__ import annotations
