@@ -12,9 +12,12 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - table4: the randomization ranges' perturbation δ halved and quartered;
 - table5: T_threshold at 0.8 and 1.2 times its default;
 - table6: η at 1e-5 and 5e-5; table7: λ at 1e-2 and 1e-4;
-- f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5).
+- f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5);
+- readings_hopper_fast (not the paper's): the reverse term's weight (β, η) and the KL
+  term on the finished fast-preset hopper run (restore it with --unpack-dir
+  experiments/carry), which is that study's reference.
 Each variant differs from the defaults only by its overrides, so the default
-halfcheetah run (table1_halfcheetah) is every table's reference column, and a variant
+halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
 starts from a copy of the reference run's stages that its overrides do not touch
 (`shared_stages`: source, authorized and, for tcrl.* overrides, randomization; the
 copy is recorded in the run folder's shared_stages.json): run table1 first.
@@ -62,6 +65,9 @@ class Run:
 class Study:
     title: str
     runs: tuple[Run, ...]
+    # The run whose stages the variants share (see shared_stages); set below to the
+    # default halfcheetah run for the paper's tables.
+    reference: Run | None = None
 
 
 def perturbation_overrides(divisor: float) -> tuple[str, ...]:
@@ -108,6 +114,17 @@ def _sweep(prefix: str, key: str, points) -> tuple[Run, ...]:
                  for label, value, unauth, auth in points)
 
 
+# The finished Table 1 hopper run of the fast preset (experiments/carry/) and variants
+# of its TCRL stage: that run's reverse term was about 1 % of its source objective
+# (η/lr = 0.1 times L_MMD = β·MMD ≈ 0.1), and its policy's mean action kept its value on
+# the unauthorized domains (RESULTS.md, "Table 1 on hopper"). Not in the paper.
+HOPPER_FAST = Run("table1_hopper_fast", "hopper", ("preset=fast", "checkpoint_env_state=false"))
+
+
+def _hopper_fast(label: str, *overrides: str) -> Run:
+    return Run(f"readings_hopper_fast_{label}", "hopper", (*HOPPER_FAST.overrides, *overrides))
+
+
 _THRESHOLD = RandomizationConfig().threshold_fraction
 STUDIES = {
     "table1": Study("Table 1: transfer on three robots", TABLE1),
@@ -136,7 +153,17 @@ STUDIES = {
     "f5": Study("Appendix F.5: three more robots", tuple(
         Run(f"f5_{robot}", robot) for robot in ("walker2d", "inverted_double_pendulum",
                                                 "humanoid"))),
+    "readings_hopper_fast": Study(
+        "TCRL's reverse-term weight and KL term on hopper, fast preset (the TCRL issue)", (
+            HOPPER_FAST,
+            _hopper_fast("beta_1", "tcrl.beta=1"),  # L_MMD = min(1, MMD): about 10x
+            _hopper_fast("eta_3e-4", "tcrl.eta=3e-4"),  # η/lr = 1: 10x
+            _hopper_fast("beta_1_eta_3e-4", "tcrl.beta=1", "tcrl.eta=3e-4"),  # about 100x
+            _hopper_fast("no_kl", "tcrl.use_kl=false")),
+        reference=HOPPER_FAST),
 }
+STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
+           for name, study in STUDIES.items()}
 
 
 # The MuJoCo pipeline's stages in order, and the first stage that reads each kind of
@@ -153,13 +180,15 @@ FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
 SHARED = "shared_stages.json"
 
 
-def shared_stages(run: Run) -> tuple[str, ...]:
-    """The stages `run` can take from the reference run: those before the first stage
-    that any of its overrides is read by (none for an override not listed)."""
-    if not run.overrides or run.env != CHEETAH.env:
+def shared_stages(run: Run, reference: Run = CHEETAH) -> tuple[str, ...]:
+    """The stages `run` can take from `reference`: those before the first stage that
+    any of its overrides beyond the reference's is read by (none for an override not
+    listed)."""
+    own = [o for o in run.overrides if o not in reference.overrides]
+    if run == reference or not own or run.env != reference.env:
         return ()
     firsts = []
-    for override in run.overrides:
+    for override in own:
         key = override.partition("=")[0]
         first = next((stage for prefix, stage in FIRST_STAGE_READING.items()
                       if key == prefix or (prefix.endswith(".") and key.startswith(prefix))),
@@ -170,13 +199,14 @@ def shared_stages(run: Run) -> tuple[str, ...]:
     return STAGES[:min(firsts)]
 
 
-def start_from_reference(run: Run, launch: tuple[str, ...] = ()) -> pathlib.Path | None:
-    """Create `run`'s folder with the stages it shares copied from the reference run,
+def start_from_reference(run: Run, launch: tuple[str, ...] = (),
+                         reference_run: Run = CHEETAH) -> pathlib.Path | None:
+    """Create `run`'s folder with the stages it shares copied from `reference_run`'s,
     when that run has finished them; None (nothing done) otherwise. `launch` are the
     settings given to every run of the call (`--set`). Refuses if the two configurations
     differ anywhere but in `run`'s overrides."""
-    shared = shared_stages(run)
-    reference = pipeline_run.run_folder(CHEETAH.name)
+    shared = shared_stages(run, reference_run)
+    reference = pipeline_run.run_folder(reference_run.name)
     if not shared or reference is None or pipeline_run.run_folder(run.name) is not None:
         return None
     from tcrl_jax import pipeline
@@ -322,12 +352,13 @@ def main() -> None:
         deadline = time.monotonic() + args.budget_s
         # Every carried run first, finished ones and the reference run too: the
         # variants start from the reference run's stages.
-        for name in dict.fromkeys([CHEETAH.name, *(r.name for r in STUDIES[args.study].runs)]):
+        study = STUDIES[args.study]
+        for name in dict.fromkeys([study.reference.name, *(r.name for r in study.runs)]):
             carried = pathlib.Path(args.unpack_dir) / f"{name}.tgz"
             if args.unpack_dir and pipeline_run.archive_files(carried):
                 pipeline_run.unpack(name, carried)
         # The reference run first: the other runs start from its stages.
-        for run in sorted(STUDIES[args.study].runs, key=lambda r: r.name != CHEETAH.name):
+        for run in sorted(study.runs, key=lambda r: r.name != study.reference.name):
             left = deadline - time.monotonic()
             if ours(run, results) is not None:
                 continue
@@ -337,7 +368,7 @@ def main() -> None:
             started = pipeline_run.run_folder(run.name)
             if args.set and started is not None:
                 pipeline_run.check_saved_overrides(started, run.env, args.set)
-            start_from_reference(run, tuple(args.set))
+            start_from_reference(run, tuple(args.set), study.reference)
             if not pipeline_run.advance(run.name, run.env, [*run.overrides, *args.set], left,
                                         tar):
                 break  # stopped by the budget: the next call resumes this run
