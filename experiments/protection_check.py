@@ -36,7 +36,7 @@ from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.agents.ppo import PPO  # noqa: E402
 from tcrl_jax.envs import batched  # noqa: E402
 from tcrl_jax.envs import domains as domains_lib  # noqa: E402
-from tcrl_jax.transfer import TARGETS  # noqa: E402
+from tcrl_jax.transfer import TARGETS, evaluation_indices  # noqa: E402
 
 POLICIES = {"ppo": "source", "tcrl": "tcrl"}  # policy -> the stage that trained it
 
@@ -74,11 +74,11 @@ def evaluate_groups(config: config_lib.Config, run_dir: pathlib.Path, per_group:
               for name, stage in POLICIES.items()}
     first, indices, agents, policies = 0, [], [], []
     for group, found in groups.items():
-        half = first + np.arange(per_group) % len(found)
+        group_indices = evaluation_indices(first, len(found), per_group)
         first += len(found)
         for name in POLICIES:
             for seed in range(config.seeds):
-                indices.append(np.concatenate([half, half]))
+                indices.append(group_indices)
                 agents.append((group, name, seed))
                 policies.append(jax.tree.map(lambda x, s=seed: x[s], loaded[name]))
     stacked = jax.tree.map(lambda *x: np.stack([np.asarray(a) for a in x]), *policies)

@@ -48,6 +48,7 @@ import pipeline_run  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.config import DomainConfig, RandomizationConfig  # noqa: E402
 from tcrl_jax.logging import write_json  # noqa: E402
+from tcrl_jax.report import invocation_summary  # noqa: E402
 from tcrl_jax.tcrl.trainer import TCRLConfig  # noqa: E402
 
 
@@ -255,13 +256,9 @@ def ours(run: Run, results: pathlib.Path) -> dict | None:
 def ran_with(raw: dict) -> dict:
     """Commit(s), device(s) and last date of a report's invocations (`invocations`,
     or, in reports written before it, the last invocation alone)."""
-    entries = raw.get("invocations", [raw["provenance"]])
-
-    def distinct(key: str) -> str:
-        return ", ".join(str(v) for v in dict.fromkeys(e.get(key) for e in entries))
-
-    return {"commit": distinct("commit"), "device": distinct("device"),
-            "date": entries[-1].get("date")}
+    summary = invocation_summary(raw.get("invocations", [raw["provenance"]]))
+    return {"commit": ", ".join(map(str, summary["commits"])),
+            "device": ", ".join(map(str, summary["devices"])), "date": summary["last_date"]}
 
 
 def table(study_name: str, results: pathlib.Path) -> dict:

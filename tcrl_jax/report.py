@@ -9,6 +9,7 @@ the tables), and evaluates each stage's final policy greedily on every layout.
 
 from __future__ import annotations
 
+import collections
 import json
 import pathlib
 from typing import Any
@@ -47,18 +48,23 @@ def first_reaching(steps: np.ndarray, values: np.ndarray, level: float) -> float
     return float(steps[hits[0]]) if hits.size else None
 
 
+def invocation_summary(entries: list[dict]) -> dict[str, Any]:
+    """The commits (in order), devices (with how many invocations ran on each) and
+    first and last dates of a run's invocations (its provenance.json entries)."""
+    return {"commits": list(dict.fromkeys(entry.get("commit") for entry in entries)),
+            "devices": dict(collections.Counter(entry.get("device") for entry in entries)),
+            "first_date": entries[0].get("date"), "last_date": entries[-1].get("date")}
+
+
 def invocations(run_dir: pathlib.Path) -> tuple[list[dict], str]:
     """The run's invocations (provenance.json, one entry per start or resume) and a line
     naming their span, commits and devices: a run that spans device calls, or whose
     report is redrawn elsewhere, was not made by its last invocation alone."""
     entries = json.loads((run_dir / "provenance.json").read_text())
-    devices: dict[str, int] = {}
-    for entry in entries:
-        devices[entry.get("device")] = devices.get(entry.get("device"), 0) + 1
-    commits = list(dict.fromkeys(entry.get("commit") for entry in entries))
-    line = (f"Run in {len(entries)} invocation(s) from {entries[0].get('date')} to "
-            f"{entries[-1].get('date')}: commit(s) {', '.join(map(str, commits))}; "
-            + ", ".join(f"{device} ({count})" for device, count in devices.items())
+    summary = invocation_summary(entries)
+    line = (f"Run in {len(entries)} invocation(s) from {summary['first_date']} to "
+            f"{summary['last_date']}: commit(s) {', '.join(map(str, summary['commits']))}; "
+            + ", ".join(f"{device} ({count})" for device, count in summary["devices"].items())
             + "; each is listed in `provenance.json`")
     return entries, line
 

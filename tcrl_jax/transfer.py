@@ -51,6 +51,14 @@ def agents_of(start: str, group: str, num_seeds: int) -> list[int]:
     return list(range(first, first + num_seeds))
 
 
+def evaluation_indices(first: int, count: int, episodes: int) -> np.ndarray:
+    """The domain index of each of an evaluation's 2 x `episodes` environments: the
+    deterministic half and the sampling half each cycle through domains
+    first .. first + count - 1."""
+    half = first + np.arange(episodes) % count
+    return np.concatenate([half, half])
+
+
 def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, loop.PerSeed]:
     """(training, evaluation) environments of every agent, in `agents_of` order: group
     g's environments cycle through its domains; evaluation cycles through the first
@@ -63,8 +71,7 @@ def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, 
         count = len(targets[group])
         shown = min(count, config.transfer.eval_domains)
         train[group] = first[group] + np.arange(config.env.num_source_envs) % count
-        half = first[group] + np.arange(config.eval_episodes) % shown
-        evaluate[group] = np.concatenate([half, half])
+        evaluate[group] = evaluation_indices(first[group], shown, config.eval_episodes)
     order = [group for _ in STARTS for group in GROUPS for _ in range(config.seeds)]
     return loop.PerSeed.from_indices(env, np.stack([train[g] for g in order])), \
         loop.PerSeed.from_indices(env, np.stack([evaluate[g] for g in order]))
