@@ -136,14 +136,16 @@ def main() -> None:
     parser.add_argument("--out", default=str(common.RESULTS))
     args = parser.parse_args()
     run_dir = pathlib.Path(args.run)
+    if args.domains < 1:
+        raise SystemExit(f"--domains {args.domains}: at least 1")
+    if not (run_dir / config_lib.RUN_CONFIG).exists():
+        raise SystemExit(f"--run {run_dir}: not a run folder (no {config_lib.RUN_CONFIG})")
     config = config_lib.load_run_config(str(run_dir))
     for stage in POLICIES.values():
         if not (run_dir / stage / loop.SUMMARY).exists():
             raise SystemExit(f"--run {run_dir}: stage {stage} has not finished")
     if not (run_dir / "transfer" / TARGETS).exists():
         raise SystemExit(f"--run {run_dir}: no {TARGETS}; run its transfer stage first")
-    if args.domains < 1:
-        raise SystemExit(f"--domains {args.domains}: at least 1")
     tag = args.tag or f"{config.env.name}_{config.preset}"
     result = evaluate_groups(config, run_dir, args.domains, jax.random.key(2026))
     payload = {"provenance": common.provenance(), "run": run_dir.name, "env": config.env.name,
