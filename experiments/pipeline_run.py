@@ -44,7 +44,7 @@ sys.path.insert(0, str(ROOT))
 CHILD_ENV = dict(os.environ)
 os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
 
-from tcrl_jax import checkpoint, loop  # noqa: E402
+from tcrl_jax import checkpoint, loop, pipeline  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 
 RUNS = ROOT / "experiments" / "runs"
@@ -157,17 +157,23 @@ def unpack(name: str, carried: pathlib.Path) -> None:
 
 
 def advance(name: str, env: str, overrides: list[str], budget_s: float,
-            tar: str = "") -> bool:
-    """Start or resume run `name` for at most `budget_s` seconds; collect its report
-    once written; pack its folder into `tar` if given. True once the report exists."""
+            tar: str = "", stage: str = "") -> bool:
+    """Start or resume run `name` for at most `budget_s` seconds (only its stage `stage`,
+    if given: a started run whose earlier stages have finished); collect its report
+    once written; pack its folder into `tar` if given. True once the report (or
+    `stage`) is finished."""
     run_dir = run_folder(name)
     if run_dir is None:
+        if stage:
+            raise SystemExit(f"{RUNS / name} holds no run: stage={stage} runs one stage of a "
+                             "started run (run without it first)")
         command = [f"env={env}", f"run_root={RUNS / name}", *overrides]
     else:
         saved = json.loads((run_dir / "config.json").read_text())
         if saved["env"]["name"] != env:
             raise SystemExit(f"{run_dir} is a run of env={saved['env']['name']}, not {env}")
-        command = [f"resume={run_dir}"]  # its saved configuration holds the overrides
+        # Its saved configuration holds the overrides.
+        command = [f"resume={run_dir}", *([f"stage={stage}"] if stage else [])]
     print("# python -m tcrl_jax.train " + " ".join(command), flush=True)
     try:
         status = subprocess.run([sys.executable, "-m", "tcrl_jax.train", *command],
@@ -176,9 +182,9 @@ def advance(name: str, env: str, overrides: list[str], budget_s: float,
     except subprocess.TimeoutExpired:
         print(f"# stopped after the budget of {budget_s:.0f} s; run again to resume")
     run_dir = run_folder(name)
-    finished = run_dir is not None and (run_dir / "report.md").exists()
-    if finished:
+    if run_dir is not None and (run_dir / "report.md").exists():
         print(f"# report collected in {collect(run_dir, name)}")
+    finished = run_dir is not None and pipeline.is_finished(run_dir, stage or "report")
     if tar and run_dir is not None:
         parts = pack(run_dir, pathlib.Path(tar))
         print(f"# run folder packed into {', '.join(str(p) for p in parts)}")

@@ -7,7 +7,8 @@
 Groups: the source domain; the authorized domain; the unauthorized domains TCRL trained
 on (`tcrl/unauthorized_domains.json`); the screening's accepted domains TCRL did not use;
 its rejected ones; and the transfer stage's fresh unauthorized targets
-(`transfer/targets.json`), which no stage trained on. Each (policy, seed, group) is one
+(`transfer/targets.json`, or drawn as that stage will draw them if it has not run), which
+no stage trained on. Each (policy, seed, group) is one
 agent of one `loop.evaluate_seeds` program: 2 x `--domains` environments cycling through
 the group's first `--domains` domains, the first half deterministic, the second sampling
 (`evaluation.evaluate`), one first episode each. TCRL is meant to score low on the
@@ -36,9 +37,19 @@ from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.agents.ppo import PPO  # noqa: E402
 from tcrl_jax.envs import batched  # noqa: E402
 from tcrl_jax.envs import domains as domains_lib  # noqa: E402
-from tcrl_jax.transfer import TARGETS, evaluation_indices  # noqa: E402
+from tcrl_jax.transfer import TARGETS, evaluation_indices, target_domains  # noqa: E402
 
 POLICIES = {"ppo": "source", "tcrl": "tcrl"}  # policy -> the stage that trained it
+
+
+def transfer_targets(config: config_lib.Config, run_dir: pathlib.Path) -> list:
+    """The transfer stage's fresh unauthorized targets: as it recorded them, or, before
+    that stage ran, drawn as it will draw them."""
+    recorded = run_dir / "transfer" / TARGETS
+    if recorded.exists():
+        return [domains_lib.Domain.from_json(d)
+                for d in json.loads(recorded.read_text())["unauthorized"]]
+    return target_domains(config)["unauthorized"]
 
 
 def domain_groups(config: config_lib.Config, run_dir: pathlib.Path) -> dict[str, list]:
@@ -56,8 +67,7 @@ def domain_groups(config: config_lib.Config, run_dir: pathlib.Path) -> dict[str,
                                   for item in screening["accepted"][len(used):]],
               "rejected": [domains_lib.Domain.from_json(item["domain"])
                            for item in screening["rejected"]],
-              "transfer_targets": [domains_lib.Domain.from_json(d) for d in
-                                   read(run_dir / "transfer" / TARGETS)["unauthorized"]]}
+              "transfer_targets": transfer_targets(config, run_dir)}
     return {name: found for name, found in groups.items() if found}
 
 
@@ -144,8 +154,6 @@ def main() -> None:
     for stage in POLICIES.values():
         if not (run_dir / stage / loop.SUMMARY).exists():
             raise SystemExit(f"--run {run_dir}: stage {stage} has not finished")
-    if not (run_dir / "transfer" / TARGETS).exists():
-        raise SystemExit(f"--run {run_dir}: no {TARGETS}; run its transfer stage first")
     tag = args.tag or f"{config.env.name}_{config.preset}"
     result = evaluate_groups(config, run_dir, args.domains, jax.random.key(2026))
     payload = {"provenance": common.provenance(), "run": run_dir.name, "env": config.env.name,

@@ -2,7 +2,7 @@
 
     python experiments/studies.py list [STUDY]
     python experiments/studies.py run STUDY [--budget-s 540] [--tar-dir DIR] [--unpack-dir DIR]
-        [--set key=value ...]
+        [--until tcrl|transfer] [--set key=value ...]
     python experiments/studies.py table STUDY [--results experiments/results]
 
 A study is a list of runs, each one `experiments/pipeline_run.py` run
@@ -25,7 +25,9 @@ copy is recorded in the run folder's shared_stages.json): run table1 first.
 `run` advances the study's unfinished runs in order within `--budget-s` (one device
 call; a stopped run resumes next time; `--tar-dir` packs each run folder it touched, to
 carry back, and `--unpack-dir` restores each from the carried <name>.tgz (or its parts);
-`--set` adds settings to every run of the study, such as checkpoint_env_state=false for
+`--until STAGE` advances each run through that stage alone (`stage=STAGE`: a variant
+whose earlier stages were copied from the reference run), to compare variants before
+paying for their transfer stages; `--set` adds settings to every run of the study, such as checkpoint_env_state=false for
 runs spread over machines that may be taken back: give the same ones for every call,
 the reference run's included). `table` writes results/study_<STUDY>.json and .md: our final returns and
 ratios beside the paper's, runs without a report marked missing.
@@ -46,6 +48,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import pipeline_run  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
+from tcrl_jax import pipeline  # noqa: E402
 from tcrl_jax.config import DomainConfig, RandomizationConfig  # noqa: E402
 from tcrl_jax.logging import write_json  # noqa: E402
 from tcrl_jax.report import invocation_summary  # noqa: E402
@@ -157,9 +160,10 @@ STUDIES = {
     "readings_hopper_fast": Study(
         "TCRL's reverse-term weight and KL term on hopper, fast preset (the TCRL issue)", (
             HOPPER_FAST,
-            _hopper_fast("beta_1", "tcrl.beta=1"),  # L_MMD = min(1, MMD): about 10x
-            _hopper_fast("eta_3e-4", "tcrl.eta=3e-4"),  # η/lr = 1: 10x
+            # The strongest first: a device call may finish only the first runs.
             _hopper_fast("beta_1_eta_3e-4", "tcrl.beta=1", "tcrl.eta=3e-4"),  # about 100x
+            _hopper_fast("eta_3e-4", "tcrl.eta=3e-4"),  # η/lr = 1: 10x
+            _hopper_fast("beta_1", "tcrl.beta=1"),  # L_MMD = min(1, MMD): about 10x
             _hopper_fast("no_kl", "tcrl.use_kl=false")),
         reference=HOPPER_FAST),
 }
@@ -210,8 +214,6 @@ def start_from_reference(run: Run, launch: tuple[str, ...] = (),
     reference = pipeline_run.run_folder(reference_run.name)
     if not shared or reference is None or pipeline_run.run_folder(run.name) is not None:
         return None
-    from tcrl_jax import pipeline
-
     if not all(pipeline.is_finished(reference, stage) for stage in shared):
         return None
     config = config_lib.parse_overrides([f"env={run.env}",
@@ -328,6 +330,9 @@ def main() -> None:
     parser.add_argument("--budget-s", type=float, default=540)
     parser.add_argument("--tar-dir", default="")
     parser.add_argument("--unpack-dir", default="")
+    parser.add_argument("--until", default="", choices=("", "tcrl", "transfer"),
+                        help="advance each run only through this stage (runs whose "
+                             "earlier stages are shared from the reference run)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="settings added to every run (e.g. checkpoint_env_state=false)")
     parser.add_argument("--results", default=str(pipeline_run.RESULTS))
@@ -357,17 +362,19 @@ def main() -> None:
         # The reference run first: the other runs start from its stages.
         for run in sorted(study.runs, key=lambda r: r.name != study.reference.name):
             left = deadline - time.monotonic()
-            if ours(run, results) is not None:
+            started = pipeline_run.run_folder(run.name)
+            if ours(run, results) is not None or (
+                    args.until and started is not None
+                    and pipeline.is_finished(started, args.until)):
                 continue
             if left < 30:
                 break
             tar = str(pathlib.Path(args.tar_dir) / f"{run.name}.tgz") if args.tar_dir else ""
-            started = pipeline_run.run_folder(run.name)
             if args.set and started is not None:
                 pipeline_run.check_saved_overrides(started, run.env, args.set)
             start_from_reference(run, tuple(args.set), study.reference)
             if not pipeline_run.advance(run.name, run.env, [*run.overrides, *args.set], left,
-                                        tar):
+                                        tar, args.until):
                 break  # stopped by the budget: the next call resumes this run
         print(markdown(table(args.study, results)))
     else:
