@@ -33,6 +33,7 @@ import shutil
 import subprocess
 import sys
 import tarfile
+import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -51,6 +52,7 @@ RUNS = ROOT / "experiments" / "runs"
 RESULTS = ROOT / "experiments" / "results"
 KEPT = ("report.md", "config.json", "provenance.json")
 PART_BYTES = 15 * 2**20
+SHARED = "shared_stages.json"  # the stages a run copied from another (studies.py)
 
 
 def run_folder(name: str) -> pathlib.Path | None:
@@ -62,32 +64,61 @@ def run_folder(name: str) -> pathlib.Path | None:
 
 
 def collect(run_dir: pathlib.Path, name: str) -> pathlib.Path:
-    """Copy the report and every stage's numbers (not the checkpoints) to results/<name>/."""
+    """Copy the report (once written) and the numbers of every stage it did not copy
+    from another run (`shared_from`), without checkpoints, to results/<name>/."""
     out = RESULTS / name
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
     for item in KEPT:
-        shutil.copy2(run_dir / item, out / item)
-    shutil.copytree(run_dir / "report", out / "report")
+        if (run_dir / item).exists():
+            shutil.copy2(run_dir / item, out / item)
+    if (run_dir / "report").exists():
+        shutil.copytree(run_dir / "report", out / "report")
+    shared = [run_dir / stage for stage in shared_from(run_dir)[1]]
     for path in run_dir.rglob("*"):
+        if any(path.is_relative_to(stage) for stage in shared):
+            continue
         if path.name in ("summary.json", "metrics.csv", "domains.json", "targets.json",
                          "start_returns.json", "unauthorized_domains.json", "screening.png",
-                         "shared_stages.json") and "checkpoints" not in path.parts:
+                         SHARED) and "checkpoints" not in path.parts:
             target = out / path.relative_to(run_dir)
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(path, target)
     return out
 
 
+def copy_stages(reference: pathlib.Path, run_dir: pathlib.Path, stages) -> None:
+    """Copy `stages` of the run folder `reference` into `run_dir`, each whole or not at
+    all (a kill mid-copy leaves no half stage)."""
+    for stage in stages:
+        partial = run_dir / f"{stage}.copying"
+        shutil.rmtree(partial, ignore_errors=True)
+        shutil.copytree(reference / stage, partial)
+        partial.rename(run_dir / stage)
+
+
+def shared_from(run_dir: pathlib.Path) -> tuple[pathlib.Path, list[str]]:
+    """The run folder whose stages `run_dir` copied (studies.py's variants) and which
+    stages; (run_dir, []) when it shares none. Found by its name under RUNS, as the
+    machine that copied them may keep runs elsewhere."""
+    path = run_dir / SHARED
+    if not path.exists():
+        return run_dir, []
+    recorded = json.loads(path.read_text())
+    reference = pathlib.Path(recorded["from"])
+    return RUNS / reference.parent.name / reference.name, list(recorded["stages"])
+
+
 def _left_out(run_dir: pathlib.Path) -> set[pathlib.Path]:
-    """What `pack` leaves out of each stage's checkpoints: every step but the latest,
-    saves a kill left unfinished (orbax's temporary folders) and, of a finished stage
-    (its summary.json written), the training state. A finished stage never resumes and
-    later stages read its policy alone; its training state holds every environment's
-    physics (about 4.7 KB per hopper environment), which would make the archive hundreds
-    of MB."""
-    left_out = set()
+    """What `pack` leaves out: the stages copied from another run (`shared_from`: the
+    reference run is carried on its own, and `unpack` copies them back); of each
+    stage's checkpoints, every step but the latest, saves a kill left unfinished
+    (orbax's temporary folders) and, of a finished stage (its summary.json written),
+    the training state. A finished stage never resumes and later stages read its policy
+    alone; its training state holds every environment's physics (about 4.7 KB per hopper
+    environment), which would make the archive hundreds of MB."""
+    left_out = {run_dir / stage for stage in shared_from(run_dir)[1]}
     for checkpoints in run_dir.rglob("checkpoints"):
         steps = [p for p in checkpoints.iterdir() if p.name.isdigit()]
         latest = max(steps, key=lambda p: int(p.name), default=None)
@@ -134,7 +165,8 @@ def archive_files(carried: pathlib.Path) -> list[pathlib.Path]:
 
 def unpack(name: str, carried: pathlib.Path) -> None:
     """Restore experiments/runs/<name>/ from `carried` (a `pack` archive, or its parts
-    `carried`.partNN), unless a run folder is already there."""
+    `carried`.partNN), unless a run folder is already there; the stages it shares with
+    another run are copied from that run's folder, which must be here (unpacked first)."""
     if run_folder(name) is not None:
         print(f"# {run_folder(name)} is already here: {carried} not unpacked")
         return
@@ -149,6 +181,14 @@ def unpack(name: str, carried: pathlib.Path) -> None:
     unpacking.mkdir(parents=True)
     with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as packed:
         packed.extractall(unpacking, filter="data")
+    for run_dir in unpacking.iterdir():
+        reference, shared = shared_from(run_dir)
+        missing = [stage for stage in shared if not (run_dir / stage).exists()]
+        if not all((reference / stage).exists() for stage in missing):
+            shutil.rmtree(unpacking)
+            raise SystemExit(f"{carried} shares stages {missing} with {reference}, which is "
+                             "not here: unpack that run first")
+        copy_stages(reference, run_dir, missing)
     (RUNS / name).mkdir(parents=True, exist_ok=True)
     for item in unpacking.iterdir():
         item.rename(RUNS / name / item.name)
@@ -156,35 +196,58 @@ def unpack(name: str, carried: pathlib.Path) -> None:
     print(f"# {run_folder(name)} unpacked from {len(parts)} file(s)")
 
 
+def _train(command: list[str], budget_s: float) -> bool:
+    """`python -m tcrl_jax.train <command>` for at most `budget_s` seconds; True if it
+    finished with status 0."""
+    print("# python -m tcrl_jax.train " + " ".join(command), flush=True)
+    try:
+        status = subprocess.run([sys.executable, "-m", "tcrl_jax.train", *command],
+                                cwd=ROOT, timeout=max(budget_s, 1), env=CHILD_ENV).returncode
+    except subprocess.TimeoutExpired:
+        print(f"# stopped after the budget of {budget_s:.0f} s; run again to resume")
+        return False
+    print(f"# train exited with status {status}")
+    return status == 0
+
+
+def pending_stages(run_dir: pathlib.Path, until: str) -> list[str]:
+    """The unfinished stages of the run in `run_dir` up to and including `until`."""
+    names = [name for name, _ in pipeline.stages_for(config_lib.load_run_config(str(run_dir)))]
+    if until not in names:
+        raise SystemExit(f"{until!r} is not a stage of {run_dir}; its stages: {names}")
+    return [stage for stage in names[:names.index(until) + 1]
+            if not pipeline.is_finished(run_dir, stage)]
+
+
 def advance(name: str, env: str, overrides: list[str], budget_s: float,
-            tar: str = "", stage: str = "") -> bool:
-    """Start or resume run `name` for at most `budget_s` seconds (only its stage `stage`,
-    if given: a started run whose earlier stages have finished); collect its report
-    once written; pack its folder into `tar` if given. True once the report (or
-    `stage`) is finished."""
+            tar: str = "", until: str = "") -> bool:
+    """Start or resume run `name` for at most `budget_s` seconds: all its stages, or,
+    with `until`, the unfinished ones up to that stage, one `stage=` call each (a
+    started run: a study variant, whose first stages were copied from another run).
+    Collects its report and numbers once it (or `until`) has finished; packs its folder
+    into `tar` if given. True once the report (or `until`) is finished."""
+    deadline = time.monotonic() + budget_s
     run_dir = run_folder(name)
+    if run_dir is None and until:
+        raise SystemExit(f"{RUNS / name} holds no run: --until {until} advances a started "
+                         "run (run without it first)")
     if run_dir is None:
-        if stage:
-            raise SystemExit(f"{RUNS / name} holds no run: stage={stage} runs one stage of a "
-                             "started run (run without it first)")
-        command = [f"env={env}", f"run_root={RUNS / name}", *overrides]
+        _train([f"env={env}", f"run_root={RUNS / name}", *overrides], budget_s)
     else:
         saved = json.loads((run_dir / "config.json").read_text())
         if saved["env"]["name"] != env:
             raise SystemExit(f"{run_dir} is a run of env={saved['env']['name']}, not {env}")
         # Its saved configuration holds the overrides.
-        command = [f"resume={run_dir}", *([f"stage={stage}"] if stage else [])]
-    print("# python -m tcrl_jax.train " + " ".join(command), flush=True)
-    try:
-        status = subprocess.run([sys.executable, "-m", "tcrl_jax.train", *command],
-                                cwd=ROOT, timeout=budget_s, env=CHILD_ENV).returncode
-        print(f"# train exited with status {status}")
-    except subprocess.TimeoutExpired:
-        print(f"# stopped after the budget of {budget_s:.0f} s; run again to resume")
+        if not until:
+            _train([f"resume={run_dir}"], budget_s)
+        while until and (pending := pending_stages(run_dir, until)):
+            if not _train([f"resume={run_dir}", f"stage={pending[0]}"],
+                          deadline - time.monotonic()):
+                break
     run_dir = run_folder(name)
-    if run_dir is not None and (run_dir / "report.md").exists():
-        print(f"# report collected in {collect(run_dir, name)}")
-    finished = run_dir is not None and pipeline.is_finished(run_dir, stage or "report")
+    finished = run_dir is not None and pipeline.is_finished(run_dir, until or "report")
+    if finished:
+        print(f"# numbers collected in {collect(run_dir, name)}")
     if tar and run_dir is not None:
         parts = pack(run_dir, pathlib.Path(tar))
         print(f"# run folder packed into {', '.join(str(p) for p in parts)}")

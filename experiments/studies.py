@@ -25,9 +25,9 @@ copy is recorded in the run folder's shared_stages.json): run table1 first.
 `run` advances the study's unfinished runs in order within `--budget-s` (one device
 call; a stopped run resumes next time; `--tar-dir` packs each run folder it touched, to
 carry back, and `--unpack-dir` restores each from the carried <name>.tgz (or its parts);
-`--until STAGE` advances each run through that stage alone (`stage=STAGE`: a variant
-whose earlier stages were copied from the reference run), to compare variants before
-paying for their transfer stages; `--set` adds settings to every run of the study, such as checkpoint_env_state=false for
+`--until STAGE` advances each run only through that stage (one `stage=` call per
+unfinished stage: a variant whose earlier stages were copied from the reference run),
+to compare variants before paying for their transfer stages; `--set` adds settings to every run of the study, such as checkpoint_env_state=false for
 runs spread over machines that may be taken back: give the same ones for every call,
 the reference run's included). `table` writes results/study_<STUDY>.json and .md: our final returns and
 ratios beside the paper's, runs without a report marked missing.
@@ -39,7 +39,6 @@ import argparse
 import dataclasses
 import json
 import pathlib
-import shutil
 import sys
 import time
 
@@ -182,7 +181,6 @@ FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
                        "domains.friction_scale": "randomization",
                        "domains.damping_scale": "randomization",
                        "domains.size_delta": "randomization"}
-SHARED = "shared_stages.json"
 
 
 def shared_stages(run: Run, reference: Run = CHEETAH) -> tuple[str, ...]:
@@ -228,11 +226,8 @@ def start_from_reference(run: Run, launch: tuple[str, ...] = (),
         raise SystemExit(f"{reference} was configured differently from {run.name} in "
                          f"{differ}: its stages cannot be shared")
     run_dir = pipeline.run_dir_for(config)
-    for stage in shared:  # each stage whole or not at all: a kill mid-copy leaves no half
-        partial = run_dir / f"{stage}.copying"
-        shutil.copytree(reference / stage, partial)
-        partial.rename(run_dir / stage)
-    write_json(run_dir / SHARED, {"from": str(reference), "stages": shared})
+    pipeline_run.copy_stages(reference, run_dir, shared)
+    write_json(run_dir / pipeline_run.SHARED, {"from": str(reference), "stages": shared})
     print(f"# {run.name}: stages {', '.join(shared)} copied from {reference}")
     return run_dir
 
@@ -331,8 +326,8 @@ def main() -> None:
     parser.add_argument("--tar-dir", default="")
     parser.add_argument("--unpack-dir", default="")
     parser.add_argument("--until", default="", choices=("", "tcrl", "transfer"),
-                        help="advance each run only through this stage (runs whose "
-                             "earlier stages are shared from the reference run)")
+                        help="advance each run only through this stage (variants whose "
+                             "earlier stages were copied from the reference run)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="settings added to every run (e.g. checkpoint_env_state=false)")
     parser.add_argument("--results", default=str(pipeline_run.RESULTS))

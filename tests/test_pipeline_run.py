@@ -111,3 +111,95 @@ def test_a_repeated_first_command_resumes_and_other_settings_are_refused(tmp_pat
                                        ["preset=fast", "checkpoint_env_state=false"])
     with pytest.raises(SystemExit, match="seeds=2"):
         pipeline_run.check_saved_overrides(run_dir, "hopper", ["preset=fast", "seeds=2"])
+
+
+def test_stages_shared_with_a_reference_run_are_carried_by_that_run_alone(
+        tmp_path, monkeypatch):
+    """A study variant's copied stages stay out of its archive and come back from the
+    reference run's folder; without that folder here, nothing is unpacked."""
+    runs = tmp_path / "runs"
+    monkeypatch.setattr(pipeline_run, "RUNS", runs)
+    reference = runs / "reference" / "hopper-tcrl-seed0x2-1"
+    variant = runs / "variant" / "hopper-tcrl-seed0x2-2"
+    for run_dir in (reference, variant):
+        (run_dir / "tcrl").mkdir(parents=True)
+        (run_dir / "tcrl" / "summary.json").write_text(json.dumps({"run": run_dir.name}))
+        (run_dir / "config.json").write_text("{}")
+    (reference / "source").mkdir()
+    (reference / "source" / "summary.json").write_text('{"source": 1}')
+    pipeline_run.copy_stages(reference, variant, ["source"])
+    # Recorded where another machine keeps its runs: found here by the run's name.
+    (variant / pipeline_run.SHARED).write_text(json.dumps(
+        {"from": f"/elsewhere/runs/reference/{reference.name}", "stages": ["source"]}))
+    assert pipeline_run.shared_from(variant) == (reference, ["source"])
+    assert pipeline_run.shared_from(reference) == (reference, [])
+    out = tmp_path / "out"
+    out.mkdir()
+    pipeline_run.pack(variant, out / "variant.tgz")
+    import tarfile
+
+    with tarfile.open(out / "variant.tgz") as packed:
+        names = packed.getnames()
+    assert f"{variant.name}/tcrl/summary.json" in names
+    assert not any("/source" in name for name in names)
+
+    shutil.rmtree(runs / "variant")
+    shutil.rmtree(runs / "reference")
+    with pytest.raises(SystemExit, match="shares stages \\['source'\\] with .*unpack that run"):
+        pipeline_run.unpack("variant", out / "variant.tgz")
+    assert not (runs / "variant").exists() and list(runs.iterdir()) == []
+    (reference / "source").mkdir(parents=True)
+    (reference / "source" / "summary.json").write_text('{"source": 1}')
+    pipeline_run.unpack("variant", out / "variant.tgz")
+    assert json.loads((variant / "source" / "summary.json").read_text()) == {"source": 1}
+    assert json.loads((variant / "tcrl" / "summary.json").read_text()) == {"run": variant.name}
+    # Its numbers are collected without the stages the reference run's results hold.
+    monkeypatch.setattr(pipeline_run, "RESULTS", tmp_path / "results")
+    collected = pipeline_run.collect(variant, "variant")
+    assert sorted(str(p.relative_to(collected)) for p in collected.rglob("*.json")) == [
+        "config.json", pipeline_run.SHARED, "tcrl/summary.json"]
+
+
+def test_advance_until_a_stage_runs_each_unfinished_stage_up_to_it_in_turn(
+        tmp_path, monkeypatch):
+    from tcrl_jax import config as config_lib
+    from tcrl_jax import pipeline
+
+    monkeypatch.setattr(pipeline_run, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(pipeline_run, "RESULTS", tmp_path / "results")
+    with pytest.raises(SystemExit, match="holds no run: --until tcrl advances a started run"):
+        pipeline_run.advance("variant", "hopper", [], 60, until="tcrl")
+    config = config_lib.parse_overrides(
+        ["env=hopper", "preset=smoke", f"run_root={tmp_path / 'runs' / 'variant'}"])
+    run_dir = pipeline.run_dir_for(config)
+    for stage in ("source", "authorized"):  # as copied from a reference run
+        (run_dir / stage).mkdir()
+        (run_dir / stage / "summary.json").write_text("{}")
+    (run_dir / "randomization").mkdir()
+    (run_dir / "randomization" / "domains.json").write_text('{"complete": true}')
+    with pytest.raises(SystemExit, match="'nonsense' is not a stage of"):
+        pipeline_run.pending_stages(run_dir, "nonsense")
+    assert pipeline_run.pending_stages(run_dir, "transfer") == ["tcrl", "transfer"]
+
+    calls = []
+
+    def train(command, budget_s, fail_at=""):
+        calls.append(command)
+        stage = command[-1].removeprefix("stage=")
+        if stage == fail_at:
+            return False
+        (run_dir / stage).mkdir()
+        (run_dir / stage / "summary.json").write_text("{}")
+        return True
+
+    monkeypatch.setattr(pipeline_run, "_train", lambda c, b: train(c, b, fail_at="transfer"))
+    assert not pipeline_run.advance("variant", "hopper", [], 60, until="transfer")
+    assert calls == [[f"resume={run_dir}", "stage=tcrl"], [f"resume={run_dir}", "stage=transfer"]]
+    monkeypatch.setattr(pipeline_run, "_train", train)
+    calls.clear()
+    assert pipeline_run.advance("variant", "hopper", [], 60, until="transfer")
+    assert calls == [[f"resume={run_dir}", "stage=transfer"]]
+    assert (tmp_path / "results" / "variant" / "transfer" / "summary.json").exists()
+    calls.clear()
+    assert pipeline_run.advance("variant", "hopper", [], 60, until="tcrl")  # nothing to run
+    assert calls == []

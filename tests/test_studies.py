@@ -115,7 +115,7 @@ def test_a_variant_starts_from_a_copy_of_the_reference_stages(tmp_path, monkeypa
     assert sorted(p.name for p in run_dir.iterdir() if p.is_dir()) == [
         "authorized", "randomization", "source"]
     assert json.loads((run_dir / "config.json").read_text())["tcrl"]["use_mmd"] is False
-    assert json.loads((run_dir / studies.SHARED).read_text())["stages"] == [
+    assert json.loads((run_dir / studies.pipeline_run.SHARED).read_text())["stages"] == [
         "source", "authorized", "randomization"]
     assert all(pipeline.is_finished(run_dir, s) for s in ("source", "authorized", "randomization"))
     assert studies.start_from_reference(variant) is None  # started already: left as it is
