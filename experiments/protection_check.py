@@ -3,6 +3,7 @@
 
     python experiments/protection_check.py --run experiments/runs/<name>/<run folder>
         [--domains 16] [--tag hopper_fast] [--out experiments/results]
+    python experiments/protection_check.py --table TAG [TAG ...] --tag NAME
 
 Groups: the source domain; the authorized domain; the unauthorized domains TCRL trained
 on (`tcrl/unauthorized_domains.json`); the screening's accepted domains TCRL did not use;
@@ -14,7 +15,9 @@ the group's first `--domains` domains, the first half deterministic, the second 
 (`evaluation.evaluate`), one first episode each. TCRL is meant to score low on the
 unauthorized groups while PPO scores as it does on the source; if its low returns hold
 on the domains it trained on but not on fresh ones, the protection does not generalize
-over the randomization ranges. Writes protection_<tag>.json and a plot.
+over the randomization ranges. Writes protection_<tag>.json and a plot. `--table` puts
+earlier results side by side (protection_<NAME>.json and .md), with each unauthorized
+group's selectivity: TCRL/PPO there over TCRL/PPO on the source.
 """
 
 from __future__ import annotations
@@ -137,14 +140,77 @@ def plot(result: dict, path: pathlib.Path, title: str) -> None:
     common.save_figure(fig, path)
 
 
+UNAUTHORIZED_GROUPS = ("unauthorized_training", "accepted_unused", "rejected",
+                       "transfer_targets")
+
+
+def table(tags: list[str], out: pathlib.Path) -> dict:
+    """Earlier results protection_<tag>.json side by side: per tag, each group's TCRL/PPO
+    deterministic return and, per unauthorized group, its `selectivity`: that ratio over
+    the source's. Below 1, TCRL falls further below PPO there than on the source: a
+    protection beyond a weaker policy."""
+    rows = []
+    for tag in tags:
+        path = out / f"protection_{tag}.json"
+        if not path.exists():
+            raise SystemExit(f"--table {tag}: no {path}")
+        raw = json.loads(path.read_text())
+        groups, where = raw["groups"], raw["provenance"]
+        source = groups["source"]["tcrl_over_ppo"]
+        rows.append({"tag": tag, "tcrl": raw.get("tcrl", {}),
+                     "tcrl_over_ppo": {g: v["tcrl_over_ppo"] for g, v in groups.items()},
+                     "deterministic": {g: {name: v[name]["deterministic"] for name in POLICIES}
+                                       for g, v in groups.items()},
+                     "selectivity": {g: groups[g]["tcrl_over_ppo"] / source
+                                     for g in UNAUTHORIZED_GROUPS if g in groups},
+                     "commit": where["commit"], "device": where["device"],
+                     "date": where["date"]})
+    return {"tags": tags, "rows": rows}
+
+
+def table_markdown(result: dict) -> str:
+    groups = ("source", "authorized", *UNAUTHORIZED_GROUPS)
+    lines = ["Deterministic return without fine-tuning, TCRL / PPO source policy (mean of the "
+             "seeds), per domain group; in brackets the selectivity (that ratio over the "
+             "source's: below 1, TCRL is weaker there than its source return explains).", "",
+             "| tag | " + " | ".join(groups) + " | commit, device, date |",
+             "|---|" + "---:|" * len(groups) + "---|"]
+    for row in result["rows"]:
+        cells = []
+        for group in groups:
+            ratio = row["tcrl_over_ppo"].get(group)
+            cell = "–" if ratio is None else f"{ratio:.2f}"
+            if group in row["selectivity"]:
+                cell += f" ({row['selectivity'][group]:.2f})"
+            cells.append(cell)
+        lines.append(f"| {row['tag']} | " + " | ".join(cells)
+                     + f" | {row['commit']}, {row['device']}, {row['date'][:10]} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", required=True, help="a finished TCRL run folder")
+    parser.add_argument("--run", help="a finished TCRL run folder")
+    parser.add_argument("--table", nargs="+", metavar="TAG",
+                        help="instead: tabulate earlier results protection_<TAG>.json in --out "
+                             "into protection_<--tag>.json and .md")
     parser.add_argument("--domains", type=int, default=16,
                         help="domains per group evaluated (its first ones), 2 episodes each")
     parser.add_argument("--tag", default="")
     parser.add_argument("--out", default=str(common.RESULTS))
     args = parser.parse_args()
+    if args.table:
+        if not args.tag:
+            raise SystemExit("--table needs --tag, the name of the table it writes")
+        result = table(args.table, pathlib.Path(args.out))
+        path = common.write(f"protection_{args.tag}", {"provenance": common.provenance(),
+                                                       **result}, pathlib.Path(args.out))
+        text = table_markdown(result)
+        path.with_suffix(".md").write_text(text + "\n")
+        print(text)
+        return
+    if not args.run:
+        raise SystemExit("give --run (a finished TCRL run folder) or --table")
     run_dir = pathlib.Path(args.run)
     if args.domains < 1:
         raise SystemExit(f"--domains {args.domains}: at least 1")
@@ -158,6 +224,7 @@ def main() -> None:
     result = evaluate_groups(config, run_dir, args.domains, jax.random.key(2026))
     payload = {"provenance": common.provenance(), "run": run_dir.name, "env": config.env.name,
                "preset": config.preset, "seeds": config.seeds,
+               "tcrl": config_lib.to_dict(config)["tcrl"],
                "domains_per_group": args.domains, "groups": result}
     path = common.write(f"protection_{tag}", payload, pathlib.Path(args.out))
     plot(result, path.with_suffix(".png"),

@@ -13,8 +13,8 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - table5: T_threshold at 0.8 and 1.2 times its default;
 - table6: η at 1e-5 and 5e-5; table7: λ at 1e-2 and 1e-4;
 - f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5);
-- readings_hopper_fast (not the paper's): the reverse term's weight (β, η) and the KL
-  term on the finished fast-preset hopper run (restore it with --unpack-dir
+- readings_hopper_fast (not the paper's): the reverse term's weight (β, η), TCRL's
+  start (tcrl.start=source) and the KL term on the finished fast-preset hopper run (restore it with --unpack-dir
   experiments/carry), which is that study's reference.
 Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
@@ -157,10 +157,14 @@ STUDIES = {
         Run(f"f5_{robot}", robot) for robot in ("walker2d", "inverted_double_pendulum",
                                                 "humanoid"))),
     "readings_hopper_fast": Study(
-        "TCRL's reverse-term weight and KL term on hopper, fast preset (the TCRL issue)", (
+        "TCRL's reverse-term weight, start and KL term on hopper, fast preset (the TCRL issue)", (
             HOPPER_FAST,
             # The strongest first: a device call may finish only the first runs.
             _hopper_fast("beta_1_eta_3e-4", "tcrl.beta=1", "tcrl.eta=3e-4"),  # about 100x
+            # The same from each source seed's policy rather than a fresh start.
+            _hopper_fast("start_source_beta_1_eta_3e-4", "tcrl.start=source", "tcrl.beta=1",
+                         "tcrl.eta=3e-4"),
+            _hopper_fast("start_source", "tcrl.start=source"),
             _hopper_fast("eta_3e-4", "tcrl.eta=3e-4"),  # η/lr = 1: 10x
             _hopper_fast("beta_1", "tcrl.beta=1"),  # L_MMD = min(1, MMD): about 10x
             _hopper_fast("no_kl", "tcrl.use_kl=false")),

@@ -303,6 +303,9 @@ class Config:
             section, _, name = key.rpartition(".")
             if getattr(getattr(self, section) if section else self, name):
                 raise ConfigError(f"{key} is for the MuJoCo robots; env=maze does not take it")
+        if self.tcrl.start != "random":
+            raise ConfigError(f"tcrl.start={self.tcrl.start} is for the MuJoCo robots; env=maze "
+                              "trains its TCRL Q-network from a fresh initialization")
         layouts = self.maze_layouts()
         targets = self.maze.transfer_targets
         if len(set(targets)) != len(targets):

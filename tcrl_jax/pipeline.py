@@ -141,9 +141,20 @@ def unauthorized_domains(config: config_lib.Config, stage_dir: pathlib.Path) -> 
     return found
 
 
+def tcrl_starting_policy(config: config_lib.Config, run_dir: pathlib.Path,
+                         trainer: TCRL) -> dict | None:
+    """TCRL's starting policies: None (a fresh initialization, Algorithm 2) or, with
+    tcrl.start=source, the source stage's, seed for seed."""
+    if config.tcrl.start == "random":
+        return None
+    return checkpoint.load_policy(run_dir / "source", trainer.policy_template(),
+                                  config.checkpoint_meta("ppo"))
+
+
 def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
-    """Algorithm 2: TCRL from a fresh initialization on the source + unauthorized
-    batch, with π_auth and D_auth from the authorized stage. Each iteration collects
+    """Algorithm 2: TCRL from a fresh initialization (or the source policies,
+    tcrl.start) on the source + unauthorized batch, with π_auth and D_auth from the
+    authorized stage. Each iteration collects
     ppo.steps_per_collect source and as many unauthorized transitions, so it runs as
     many iterations as the source stage (twice its env steps)."""
     stage_dir = run_dir / "tcrl"
@@ -166,6 +177,7 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     return loop.run_stage(stage_dir, "tcrl", trainer, env, _eval_env(config, source),
                           _schedule(config, ppo_config, config.ppo.steps_per_collect),
                           config.checkpoint_meta("tcrl"), keys, eval_key,
+                          tcrl_starting_policy(config, run_dir, trainer),
                           fixed={"authorized": loop.broadcast_seeds(authorized, config.seeds)})
 
 

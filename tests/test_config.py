@@ -58,6 +58,8 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
     (["eval_every=-1"], "eval_every=-1 must be >= 0"),
     (["eval_mode=async"], "eval_mode='async'; allowed: \\['auto', 'alongside', 'separate'\\]"),
     (["env=maze", "eval_mode=alongside"], "env=maze evaluates separately"),
+    (["tcrl.start=pretrained"], "tcrl.start='pretrained'; allowed: \\['random', 'source'\\]"),
+    (["env=maze", "tcrl.start=source"], "tcrl.start=source is for the MuJoCo robots"),
     (["steps_per_log=3000"], "steps_per_log=3000 must be a positive multiple"),
     (["resume=/nonexistent/run"], "resume=/nonexistent/run: no such run folder"),
     (["resume=/tmp", "seed=1"], "takes no other keys"),

@@ -7,6 +7,7 @@ import json
 import pathlib
 import shutil
 
+import jax
 import numpy as np
 import pytest
 
@@ -71,6 +72,24 @@ def test_each_transfer_agent_starts_from_its_start_and_seed(finished_run):
             np.testing.assert_array_equal(first_kernel(starts)[agent], first_kernel(policy)[0])
         (scratch,) = transfer.agents_of("scratch", group, 1)
         assert not np.array_equal(first_kernel(starts)[scratch], first_kernel(saved["ppo"])[0])
+
+
+def test_tcrl_start_source_starts_each_seed_from_its_source_policy(finished_run, monkeypatch):
+    from tcrl_jax import checkpoint, loop, pipeline
+    from tcrl_jax.agents.ppo import PPO
+
+    config = config_lib.load_run_config(str(finished_run))
+    meta = config.checkpoint_meta("ppo")
+    ppo = PPO(config.ppo, meta.observation_size, meta.action_size, config.env.num_source_envs)
+    source = checkpoint.load_policy(finished_run / "source", ppo.policy_template())
+    given = []  # the starting policy run_tcrl_stage hands the stage's loop
+    monkeypatch.setattr(loop, "run_stage", lambda *args, **kwargs: given.append(args[9]) or {})
+    for start in ("random", "source"):
+        config.tcrl.start = start
+        pipeline.run_tcrl_stage(config, finished_run)
+    assert given[0] is None
+    for a, b in zip(jax.tree.leaves(given[1]), jax.tree.leaves(source), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(finished_run):

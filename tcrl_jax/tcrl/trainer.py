@@ -22,6 +22,9 @@ from tcrl_jax.agents.ppo import shuffled_minibatches
 from tcrl_jax.tcrl import terms
 
 KL_SIGNS = {"minimize": -1.0, "printed": 1.0}
+# Where Algorithm 2 starts: a fresh initialization (its line 2) or each source seed's
+# trained PPO policy.
+STARTS = ("random", "source")
 
 
 @dataclasses.dataclass
@@ -56,6 +59,9 @@ class TCRLConfig:
     use_mmd: bool = True  # False: L_MMD -> 1 in the reverse weight, no MMD term
     use_kl: bool = True
     use_reverse: bool = True
+    # random: Algorithm 2's "Randomize the parameters"; source: seed i starts from the
+    # source stage's seed i (actor, critic and observation statistics), a warm start.
+    start: str = "random"
 
     def reverse_weight(self, learning_rate: float) -> float:
         """The weight of the reverse term in the one loss."""
@@ -76,6 +82,8 @@ class TCRLConfig:
             raise ValueError(f"tcrl.num_kernels={self.num_kernels} must be >= 1")
         if self.kl_sign not in KL_SIGNS:
             raise ValueError(f"tcrl.kl_sign={self.kl_sign!r}; allowed: {sorted(KL_SIGNS)}")
+        if self.start not in STARTS:
+            raise ValueError(f"tcrl.start={self.start!r}; allowed: {list(STARTS)}")
 
 
 @struct.dataclass
