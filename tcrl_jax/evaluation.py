@@ -13,14 +13,18 @@ accelerator, where a step of a few thousand environments costs what a step of a 
 dozen does, it costs almost nothing. A snapshot of the policy is evaluated through
 the same keys as the separate evaluation, so the result is the same; it only comes
 in later, once every environment has ended its episode.
+
+An evaluation's environments may form groups (TCRL's source and unauthorized domains),
+each half holding the groups in order: `split_groups` gives each group its returns.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -56,7 +60,40 @@ class FirstEpisodes:
                 "eval_return_stochastic": self.returns[..., half:].mean(-1),
                 "eval_length_deterministic": self.lengths[..., :half].mean(-1),
                 "eval_length_stochastic": self.lengths[..., half:].mean(-1),
-                "eval_returns": self.returns}
+                "eval_returns": self.returns, "eval_lengths": self.lengths}
+
+
+def group_keys(groups: Sequence[str]) -> tuple[str, ...]:
+    """The metrics of an evaluation over the environment groups `groups`: EVAL_KEYS for
+    the first, the main one, and eval_<group>_return_{deterministic,stochastic} for each
+    other."""
+    return EVAL_KEYS + tuple(f"eval_{group}_return_{mode}" for group in groups[1:]
+                             for mode in ("deterministic", "stochastic"))
+
+
+def split_groups(result: dict, sizes: dict[str, int]) -> dict:
+    """`result` (a `summary` on the host, leaves [..., envs]) over environment groups:
+    each half (deterministic, then stochastic) holds `sizes[group]` environments of each
+    group, in order. EVAL_KEYS become the first group's alone; each other group gains
+    its `group_keys` returns."""
+    returns, lengths = np.asarray(result["eval_returns"]), np.asarray(result["eval_lengths"])
+    half = returns.shape[-1] // 2
+    if sum(sizes.values()) != half:
+        raise ValueError(f"groups {sizes} do not fill an evaluation half of {half} envs")
+    split, first = dict(result), 0
+    for index, (group, size) in enumerate(sizes.items()):
+        deterministic = slice(first, first + size)
+        stochastic = slice(half + first, half + first + size)
+        first += size
+        if index == 0:
+            split["eval_return_deterministic"] = returns[..., deterministic].mean(-1)
+            split["eval_return_stochastic"] = returns[..., stochastic].mean(-1)
+            split["eval_length_deterministic"] = lengths[..., deterministic].mean(-1)
+            split["eval_length_stochastic"] = lengths[..., stochastic].mean(-1)
+        else:
+            split[f"eval_{group}_return_deterministic"] = returns[..., deterministic].mean(-1)
+            split[f"eval_{group}_return_stochastic"] = returns[..., stochastic].mean(-1)
+    return split
 
 
 def first_episodes(env, state, key: jax.Array, policy) -> tuple[jax.Array, jax.Array, jax.Array]:

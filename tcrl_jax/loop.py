@@ -291,7 +291,8 @@ def _finite_mean(values: np.ndarray) -> float:
     return float(finite.mean()) if finite.size else float("nan")
 
 
-def _seed_rows(metrics: dict[str, np.ndarray], last_return: np.ndarray) -> list[dict]:
+def _seed_rows(metrics: dict[str, np.ndarray], last_return: np.ndarray,
+               eval_keys: tuple[str, ...] = evaluation.EVAL_KEYS) -> list[dict]:
     """One row per seed: means over the call's iterations; the episode return is the
     mean over the episodes finished in this call (the previous value if none did)."""
     rows = []
@@ -305,19 +306,22 @@ def _seed_rows(metrics: dict[str, np.ndarray], last_return: np.ndarray) -> list[
                     if k not in ("env_steps", "episodes")})
         row["episodes"] = int(finished)
         row["episode_return"] = float(last_return[seed])
-        row.update(dict.fromkeys(evaluation.EVAL_KEYS, float("nan")))  # filled when evaluated
+        row.update(dict.fromkeys(eval_keys, float("nan")))  # filled when evaluated
         rows.append(row)
     return rows
 
 
 def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedule: Schedule,
               meta: checkpoint.CheckpointMeta, keys: jax.Array, eval_key: jax.Array,
-              policy: dict | None = None, fixed: dict | None = None) -> dict[str, Any]:
+              policy: dict | None = None, fixed: dict | None = None,
+              eval_groups: dict[str, int] | None = None) -> dict[str, Any]:
     """Train (or resume, or skip if finished) one stage; returns its summary.
 
     `keys` [num_seeds] seed the agents; `policy` (leading seed axis), when given, is
     the starting policy (a fine-tune); `fixed` sets state fields that training reads
     but does not change (TCRL's D_auth), on a fresh start (a resume restores them).
+    `eval_groups` (`evaluation.split_groups`'s sizes) splits each evaluation of
+    `eval_env` into groups, the first reported as EVAL_KEYS.
     Evaluation keys derive from `eval_key` and the step, so evaluating more or less
     often does not change training.
     """
@@ -351,7 +355,8 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     logger = MetricsLogger(stage_dir, resume_after=resumed_at)
     progress = Progress(name, schedule.total_steps, agents=num_seeds)
     last_return = np.full(num_seeds, np.nan)
-    evals = _evaluations(logger.previous_rows())
+    eval_keys = evaluation.group_keys(list(eval_groups or {"": 0}))
+    evals = _evaluations(logger.previous_rows(), eval_keys)
     if logger.previous_rows():
         last_return[:] = [r["episode_return"] for r in logger.previous_rows()[-num_seeds:]]
     if schedule.eval_alongside:
@@ -372,10 +377,12 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             step, rows, evaluated = waiting.pop(0)
             if evaluated:
                 result = results.pop(step)
+                if eval_groups:
+                    result = evaluation.split_groups(result, eval_groups)
                 for seed, row in enumerate(rows):
-                    row.update({k: float(result[k][seed]) for k in evaluation.EVAL_KEYS})
+                    row.update({k: float(result[k][seed]) for k in eval_keys})
                 evals.append({"env_steps": step,
-                              **{k: result[k].tolist() for k in evaluation.EVAL_KEYS}})
+                              **{k: np.asarray(result[k]).tolist() for k in eval_keys}})
             logger.log(step, rows)
 
     started = time.perf_counter()
@@ -387,7 +394,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             state, metrics = evaluator.train(env, state, chunk)
             collects += chunk
             step = collects * schedule.steps_per_collect
-            rows = _seed_rows(sharding.to_host(metrics), last_return)
+            rows = _seed_rows(sharding.to_host(metrics), last_return, eval_keys)
             last = collects == schedule.total_collects
             evaluated = last or Schedule._crossed(schedule.eval_every, before, step)
             if evaluated:
@@ -416,14 +423,17 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     return summary
 
 
-def _evaluations(rows: list[dict]) -> list[dict]:
-    """The evaluation history in metrics rows (one row per seed, in seed order)."""
+def _evaluations(rows: list[dict],
+                 eval_keys: tuple[str, ...] = evaluation.EVAL_KEYS) -> list[dict]:
+    """The evaluation history in metrics rows (one row per seed, in seed order); a key
+    missing from rows written before it existed reads NaN."""
     by_step: dict[int, list[dict]] = {}
     for row in rows:
         # The length is finite whenever a row was evaluated, even if its return is NaN.
         if math.isfinite(row["eval_length_deterministic"]):
             by_step.setdefault(row["env_steps"], []).append(row)
-    return [{"env_steps": step, **{k: [r[k] for r in seed_rows] for k in evaluation.EVAL_KEYS}}
+    return [{"env_steps": step, **{k: [r.get(k, float("nan")) for r in seed_rows]
+                                   for k in eval_keys}}
             for step, seed_rows in by_step.items()]
 
 
@@ -442,8 +452,7 @@ def summarize(evals: list[dict], last_return: np.ndarray, env_steps: int) -> dic
                                "final_train_episode_return": mean_std(last_return)}
     if evals:
         final = evals[-1]
-        for mode in ("deterministic", "stochastic"):
-            key = f"eval_return_{mode}"
+        for key in (k for k in final if "_return_" in k):  # each group's too
             summary[f"final_{key}"] = mean_std(final[key])
             best = np.max(np.asarray([e[key] for e in evals]), axis=0)
             summary[f"best_{key}"] = mean_std(best)

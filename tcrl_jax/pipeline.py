@@ -141,6 +141,20 @@ def unauthorized_domains(config: config_lib.Config, stage_dir: pathlib.Path) -> 
     return found
 
 
+def tcrl_eval_env(config: config_lib.Config, source, unauthorized: list
+                  ) -> tuple[batched.BatchedEnv, dict[str, int]]:
+    """TCRL's evaluation environments and their groups: in each half (deterministic,
+    then sampling) `eval_episodes` source environments, then as many cycling through
+    the unauthorized domains, so that Fig. 6's unauthorized curve is an evaluation of
+    the policy as the source's is, not its training episodes."""
+    episodes = config.eval_episodes
+    half = np.concatenate([np.zeros(episodes, np.int32),
+                           1 + np.arange(episodes, dtype=np.int32) % len(unauthorized)])
+    env = batched.make_env([source, *unauthorized], 1, config.env.episode_length)
+    return (env.replace(domain_index=jax.numpy.asarray(np.concatenate([half, half]))),
+            {"source": episodes, "unauthorized": episodes})
+
+
 def tcrl_starting_policy(config: config_lib.Config, run_dir: pathlib.Path,
                          trainer: TCRL) -> dict | None:
     """TCRL's starting policies: None (a fresh initialization, Algorithm 2) or, with
@@ -158,10 +172,9 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     ppo.steps_per_collect source and as many unauthorized transitions, so it runs as
     many iterations as the source stage (twice its env steps)."""
     stage_dir = run_dir / "tcrl"
-    source = config.source_domain()
-    env = batched.make_mixed_env(source, unauthorized_domains(config, stage_dir),
-                                 config.env.num_source_envs, config.env.envs_per_domain,
-                                 config.env.episode_length)
+    source, unauthorized = config.source_domain(), unauthorized_domains(config, stage_dir)
+    env = batched.make_mixed_env(source, unauthorized, config.env.num_source_envs,
+                                 config.env.envs_per_domain, config.env.episode_length)
     ppo_config = dataclasses.replace(config.ppo,
                                      steps_per_collect=2 * config.ppo.steps_per_collect,
                                      total_env_steps=2 * config.ppo.total_env_steps)
@@ -174,11 +187,13 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     authorized = authorized_data(trainer.actor, pi_auth, jax.numpy.asarray(states),
                                  trainer.normalize)
     keys, eval_key = loop.keys_for_seeds(config.seed + 4, config.seeds)
-    return loop.run_stage(stage_dir, "tcrl", trainer, env, _eval_env(config, source),
+    eval_env, eval_groups = tcrl_eval_env(config, source, unauthorized)
+    return loop.run_stage(stage_dir, "tcrl", trainer, env, eval_env,
                           _schedule(config, ppo_config, config.ppo.steps_per_collect),
                           config.checkpoint_meta("tcrl"), keys, eval_key,
                           tcrl_starting_policy(config, run_dir, trainer),
-                          fixed={"authorized": loop.broadcast_seeds(authorized, config.seeds)})
+                          fixed={"authorized": loop.broadcast_seeds(authorized, config.seeds)},
+                          eval_groups=eval_groups)
 
 
 # Env steps per second of the paper-sized PPO on a 2-core CPU without an accelerator

@@ -29,7 +29,7 @@ def agent_curves(stage_dir: pathlib.Path, key: str) -> dict[int, tuple[np.ndarra
     _, rows = read_metrics(stage_dir / "metrics.csv")
     curves: dict[int, list[tuple[float, float]]] = {}
     for row in rows:
-        if np.isfinite(row[key]):
+        if np.isfinite(row.get(key, np.nan)):  # a column newer than the run: no curve
             curves.setdefault(int(row["seed"]), []).append((row["env_steps"], row[key]))
     return {agent: (np.array([p[0] for p in points]), np.array([p[1] for p in points]))
             for agent, points in curves.items()}
@@ -278,8 +278,9 @@ def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
 
 
 def _plot_training(config: config_lib.Config, run_dir: pathlib.Path, path: pathlib.Path) -> None:
-    """Fig. 6: PPO's and TCRL's source evaluation return, and TCRL's training return
-    on the unauthorized domains, against source-domain env steps (a TCRL iteration
+    """Fig. 6: PPO's and TCRL's source evaluation return, TCRL's evaluation return on
+    its unauthorized domains (runs since it was logged) and its training return there
+    (sampled actions, dashed), against source-domain env steps (a TCRL iteration
     collects as many unauthorized steps again)."""
     import matplotlib
 
@@ -288,15 +289,18 @@ def _plot_training(config: config_lib.Config, run_dir: pathlib.Path, path: pathl
 
     seeds = list(range(config.seeds))
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    lines = (("source", "eval_return_deterministic", 1, "PPO, source"),
-             ("tcrl", "eval_return_deterministic", 2, "TCRL, source"),
-             ("tcrl", "unauthorized_episode_return", 2, "TCRL, unauthorized (training)"))
-    for stage, key, per_step, label in lines:
+    lines = (("source", "eval_return_deterministic", 1, "o-", "PPO, source"),
+             ("tcrl", "eval_return_deterministic", 2, "o-", "TCRL, source"),
+             ("tcrl", "eval_unauthorized_return_deterministic", 2, "o-",
+              "TCRL, unauthorized (evaluation)"),
+             ("tcrl", "unauthorized_episode_return", 2, "--",
+              "TCRL, unauthorized (training, sampled)"))
+    for stage, key, per_step, style, label in lines:
         curves = agent_curves(run_dir / stage, key)
         if len(curves) < len(seeds):
             continue
         steps, mean, low, high = mean_curve(curves, seeds)
-        line, = ax.plot(steps / per_step, mean, "o-", ms=3, label=label)
+        line, = ax.plot(steps / per_step, mean, style, ms=3, label=label)
         ax.fill_between(steps / per_step, low, high, color=line.get_color(), alpha=0.15)
     ax.set(xlabel="source-domain env steps", ylabel="return",
            title=f"Fig. 6: training on {config.env.name}")
@@ -344,6 +348,9 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
     tcrl = json.loads((run_dir / "tcrl" / loop.SUMMARY).read_text())
     source_return = {name: s["final_eval_return_deterministic"]["mean"]
                      for name, s in (("ppo", source), ("tcrl", tcrl))}
+    unauthorized = tcrl.get("final_eval_unauthorized_return_deterministic")
+    if unauthorized:  # logged since session 11
+        results["tcrl_unauthorized_return"] = unauthorized["mean"]
     results.update({"source_return": source_return, "seeds": config.seeds,
                     "finetune_env_steps": config.transfer.budget(config.ppo),
                     "provenance": entries[-1], "invocations": entries})
@@ -360,7 +367,9 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
         "## Training (Fig. 6)", "", "![Fig. 6](report/fig6.png)", "",
         f"Final deterministic source return: PPO {source_return['ppo']:.1f}, TCRL "
         f"{source_return['tcrl']:.1f} ({pct(source_return['tcrl'] / source_return['ppo'])} "
-        "of PPO's).", "",
+        "of PPO's)"
+        + (f"; TCRL on its unauthorized domains: {results['tcrl_unauthorized_return']:.1f}."
+           if "tcrl_unauthorized_return" in results else "."), "",
         "## Transfer (Fig. 7)", "", "![Fig. 7](report/fig7.png)", "",
         f"Each start fine-tuned by PPO for {results['finetune_env_steps']:,} env steps with "
         f"the from-scratch settings, on the authorized domain and on "

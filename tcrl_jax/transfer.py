@@ -103,7 +103,7 @@ def evaluate_starts(run_dir: pathlib.Path, ppo: PPO, eval_env: loop.PerSeed, pol
     found = sharding.to_host(loop.evaluate_seeds(ppo, eval_env, policies,
                                                  jax.random.fold_in(eval_key, 0)))
     result = {metric: [float(v) for v in values] for metric, values in found.items()
-              if metric != "eval_returns"}
+              if metric not in ("eval_returns", "eval_lengths")}
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json(path, result)
     return result

@@ -174,6 +174,45 @@ def test_summary_reports_mean_and_std_over_seeds(tmp_path):
     assert len(summary["evaluations"]) == 4  # every 128 steps over 512
 
 
+def test_evaluation_groups_split_each_half_by_hand():
+    # Two seeds, 6 envs: per half 1 "source" env then 2 "other" envs.
+    returns = np.array([[1.0, 2, 4, 10, 20, 40], [0, 3, 5, 0, 30, 50]])
+    lengths = np.array([[5, 6, 7, 8, 9, 10], [1, 2, 3, 4, 5, 6]])
+    result = {"eval_returns": returns, "eval_lengths": lengths,
+              "eval_return_deterministic": returns[:, :3].mean(-1)}
+    split = evaluation.split_groups(result, {"source": 1, "other": 2})
+    np.testing.assert_allclose(split["eval_return_deterministic"], [1, 0])
+    np.testing.assert_allclose(split["eval_return_stochastic"], [10, 0])
+    np.testing.assert_allclose(split["eval_length_deterministic"], [5, 1])
+    np.testing.assert_allclose(split["eval_length_stochastic"], [8, 4])
+    np.testing.assert_allclose(split["eval_other_return_deterministic"], [3, 4])
+    np.testing.assert_allclose(split["eval_other_return_stochastic"], [30, 40])
+    assert evaluation.group_keys(["source", "other"]) == evaluation.EVAL_KEYS + (
+        "eval_other_return_deterministic", "eval_other_return_stochastic")
+    with pytest.raises(ValueError, match="do not fill an evaluation half of 3 envs"):
+        evaluation.split_groups(result, {"source": 1, "other": 1})
+
+
+def test_a_stage_with_evaluation_groups_logs_and_summarizes_each_group(tmp_path):
+    ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
+    schedule = loop.Schedule(CONFIG.num_collects, 2, CONFIG.steps_per_collect, 256, 0)
+    keys, eval_key = loop.keys_for_seeds(0, 1)
+    summary = loop.run_stage(tmp_path / "groups", "test", ppo, ENV, EVAL_ENV, schedule, meta(),
+                             keys, eval_key, eval_groups={"main": 1, "other": 1})
+    policy = checkpoint.load_policy(tmp_path / "groups", ppo.policy_template())
+    final = evaluation.split_groups(jax.tree.map(np.asarray, loop.evaluate_seeds(
+        ppo, EVAL_ENV, policy, jax.random.fold_in(eval_key, CONFIG.total_env_steps))),
+        {"main": 1, "other": 1})
+    rows = read_rows(tmp_path / "groups")
+    assert float(rows[-1]["eval_other_return_deterministic"]) == pytest.approx(
+        final["eval_other_return_deterministic"][0], rel=1e-5)
+    assert float(rows[-1]["eval_return_deterministic"]) == pytest.approx(
+        final["eval_return_deterministic"][0], rel=1e-5)
+    assert summary["final_eval_other_return_stochastic"]["per_seed"] == pytest.approx(
+        final["eval_other_return_stochastic"].tolist(), rel=1e-5)
+    assert np.isnan(float(rows[0]["eval_other_return_deterministic"]))  # not evaluated
+
+
 def test_evaluation_counts_each_first_episode_and_stops_once_all_have_ended():
     """Against a Python loop over the full rollout's transitions (same keys), on mazes
     whose random walkers end at different steps; the early stop is counted."""

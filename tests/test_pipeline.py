@@ -74,6 +74,38 @@ def test_each_transfer_agent_starts_from_its_start_and_seed(finished_run):
         assert not np.array_equal(first_kernel(starts)[scratch], first_kernel(saved["ppo"])[0])
 
 
+def test_tcrl_evaluates_the_source_and_its_unauthorized_domains_apart(finished_run):
+    """The TCRL stage's last metrics rows hold the evaluation of its final policy on the
+    source and on the unauthorized domains, each from its own environments."""
+    from tcrl_jax import checkpoint, evaluation, loop, pipeline
+    from tcrl_jax.agents.ppo import PPO
+
+    config = config_lib.load_run_config(str(finished_run))
+    meta = config.checkpoint_meta("ppo")
+    ppo = PPO(config.ppo, meta.observation_size, meta.action_size, config.env.num_source_envs)
+    unauthorized = [domains.Domain.from_json(d) for d in json.loads(
+        (finished_run / "tcrl" / "unauthorized_domains.json").read_text())]
+    eval_env, groups = pipeline.tcrl_eval_env(config, config.source_domain(), unauthorized)
+    index = np.asarray(eval_env.domain_index)
+    episodes = config.eval_episodes
+    assert groups == {"source": episodes, "unauthorized": episodes}
+    assert (index[:episodes] == 0).all() and (index[episodes:2 * episodes] == 1).all()
+    np.testing.assert_array_equal(index[:2 * episodes], index[2 * episodes:])
+    policy = checkpoint.load_policy(finished_run / "tcrl", ppo.policy_template())
+    with (finished_run / "tcrl" / "metrics.csv").open() as handle:
+        last = list(csv.DictReader(handle))[-1]
+    _, eval_key = loop.keys_for_seeds(config.seed + 4, config.seeds)
+    found = evaluation.split_groups(jax.tree.map(np.asarray, loop.evaluate_seeds(
+        ppo, eval_env, policy, jax.random.fold_in(eval_key, int(last["env_steps"])))), groups)
+    for key in ("eval_return_deterministic", "eval_unauthorized_return_deterministic",
+                "eval_unauthorized_return_stochastic"):
+        assert float(last[key]) == pytest.approx(float(found[key][0]), rel=1e-5), key
+    summary = json.loads((finished_run / "tcrl" / "summary.json").read_text())
+    report_numbers = json.loads((finished_run / "report" / "transfer.json").read_text())
+    assert report_numbers["tcrl_unauthorized_return"] == pytest.approx(
+        summary["final_eval_unauthorized_return_deterministic"]["mean"])
+
+
 def test_tcrl_start_source_starts_each_seed_from_its_source_policy(finished_run, monkeypatch):
     from tcrl_jax import checkpoint, loop, pipeline
     from tcrl_jax.agents.ppo import PPO
