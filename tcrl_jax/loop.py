@@ -319,7 +319,9 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
 
     `keys` [num_seeds] seed the agents; `policy` (leading seed axis), when given, is
     the starting policy (a fine-tune); `fixed` sets state fields that training reads
-    but does not change (TCRL's D_auth), on a fresh start (a resume restores them).
+    but does not change (TCRL's D_auth), on a fresh start and on a resume: checkpoints
+    leave them out (at the fast preset D_auth is 8.6 MB of a 9 MB TCRL state without
+    environments), so the caller must give the same values again.
     `eval_groups` (`evaluation.split_groups`'s sizes) splits each evaluation of
     `eval_env` into groups, the first reported as EVAL_KEYS.
     Evaluation keys derive from `eval_key` and the step, so evaluating more or less
@@ -333,19 +335,18 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     ckpts = checkpoint.Checkpoints(stage_dir, meta)
     resumed_at = ckpts.latest_step()
     num_seeds = keys.shape[0]
+    fixed = fixed or {}
+    not_saved = dict.fromkeys(fixed, None)
+    if not schedule.checkpoint_env_state:
+        not_saved["env_state"] = None
     if resumed_at is None:
-        state = init_seeds(trainer, env, keys, policy)
-        if fixed:
-            state = state.replace(**fixed)
+        state = init_seeds(trainer, env, keys, policy).replace(**fixed)
     else:
         template = jax.eval_shape(lambda k: init_seeds(trainer, env, k, policy), keys)
-        if schedule.checkpoint_env_state:
-            state = ckpts.restore(template, resumed_at)
-        else:  # the environments were not saved: fresh episodes, keyed by the step
-            fresh = init_seeds(trainer, env, jax.vmap(jax.random.fold_in, (0, None))(
-                keys, resumed_at), policy)
-            state = ckpts.restore(template.replace(env_state=None),
-                                  resumed_at).with_episodes_of(fresh)
+        state = ckpts.restore(template.replace(**not_saved), resumed_at).replace(**fixed)
+        if not schedule.checkpoint_env_state:  # fresh episodes, keyed by the step
+            state = state.with_episodes_of(init_seeds(trainer, env, jax.vmap(
+                jax.random.fold_in, (0, None))(keys, resumed_at), policy))
         print(f"[{name}] resuming from the checkpoint at {resumed_at:,} env steps")
     mesh = sharding.make_mesh()
     state = sharding.place_state(state, mesh)
@@ -409,8 +410,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             ready = [d for d in due if not waiting or d[0] < waiting[0][0]]
             if ready:
                 ckpt_step, ckpt_state = ready[-1]
-                ckpts.save(ckpt_step, ckpt_state if schedule.checkpoint_env_state
-                           else ckpt_state.replace(env_state=None))
+                ckpts.save(ckpt_step, ckpt_state.replace(**not_saved))
                 due = [d for d in due if d[0] > ckpt_step]
             progress.update(step, _finite_mean(last_return))
     finally:

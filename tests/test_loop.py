@@ -39,8 +39,8 @@ def read_rows(stage_dir):
         return list(csv.DictReader(handle))
 
 
-def run_killed_at_log(monkeypatch, kill_at: int, stage_dir, **kwargs) -> None:
-    """`run`, killed (a KeyboardInterrupt) as it logs its `kill_at`-th row."""
+def run_killed_at_log(monkeypatch, kill_at: int, stage_dir, runner=None, **kwargs) -> None:
+    """`runner` (`run`), killed (a KeyboardInterrupt) as it logs its `kill_at`-th row."""
     original_log = logging.MetricsLogger.log
     calls = {"n": 0}
 
@@ -52,8 +52,26 @@ def run_killed_at_log(monkeypatch, kill_at: int, stage_dir, **kwargs) -> None:
 
     monkeypatch.setattr(logging.MetricsLogger, "log", crash)
     with pytest.raises(KeyboardInterrupt):
-        run(stage_dir, **kwargs)
+        (runner or run)(stage_dir, **kwargs)
     monkeypatch.setattr(logging.MetricsLogger, "log", original_log)
+
+
+def run_tcrl(stage_dir):
+    """TCRL on PointReach (its first 4 envs "source", the others "unauthorized") with a
+    fixed D_auth, checkpointed every 128 steps."""
+    from tcrl_jax.tcrl.trainer import TCRL, TCRLConfig, authorized_data
+
+    config = dataclasses.replace(CONFIG, minibatch_size=8, epochs=1)
+    trainer = TCRL(config, TCRLConfig(), 2, 1, 4, 4, authorized_size=16)
+    authorized = authorized_data(trainer.actor, trainer.init_policy(jax.random.key(5)),
+                                 jax.random.normal(jax.random.key(6), (16, 2)), trainer.normalize)
+    schedule = loop.Schedule(config.num_collects, 2, config.steps_per_collect, 256, 128)
+    keys, eval_key = loop.keys_for_seeds(0, 1)
+    summary = loop.run_stage(stage_dir, "tcrl", trainer, ENV, EVAL_ENV, schedule,
+                             checkpoint.CheckpointMeta("point", 2, 1, (16, 16), 1, "tcrl"),
+                             keys, eval_key,
+                             fixed={"authorized": loop.broadcast_seeds(authorized, 1)})
+    return summary, jax.eval_shape(lambda k: loop.init_seeds(trainer, ENV, k), keys)
 
 
 def test_checkpoint_round_trip_restores_every_leaf(tmp_path):
@@ -87,6 +105,19 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypat
         assert resumed[key] == through[key]
     # A finished stage is skipped, not retrained.
     assert run(stopped) == json.loads((stopped / loop.SUMMARY).read_text())
+
+
+def test_fixed_fields_stay_out_of_checkpoints_and_a_resume_sets_them_again(
+        tmp_path, monkeypatch):
+    through, template = run_tcrl(tmp_path / "through")
+    run_killed_at_log(monkeypatch, 3, tmp_path / "stopped", runner=run_tcrl)
+    recorded = json.loads((tmp_path / "stopped" / "checkpoints" / checkpoint.META).read_text())
+    assert len(recorded["shapes"]["state"]) == len(jax.tree.leaves(
+        template.replace(authorized=None))) < len(jax.tree.leaves(template))
+    resumed, _ = run_tcrl(tmp_path / "stopped")
+    # Every logged term after the resume (the KL term reads D_auth) as without the stop.
+    assert read_rows(tmp_path / "stopped") == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
 
 
 def test_checkpoints_without_environments_resume_from_fresh_episodes(tmp_path, monkeypatch):
