@@ -98,6 +98,19 @@ def copy_stages(reference: pathlib.Path, run_dir: pathlib.Path, stages) -> None:
         partial.rename(run_dir / stage)
 
 
+def complete_shared(run_dir: pathlib.Path) -> None:
+    """Copy in the stages `run_dir` shares (`shared_from`) that it does not hold, from
+    the reference run's folder (an unpacked archive leaves them out; a kill may have
+    stopped the first copy); SystemExit if the reference has not finished them here."""
+    reference, shared = shared_from(run_dir)
+    missing = [stage for stage in shared if not (run_dir / stage).exists()]
+    unfinished = [stage for stage in missing if not pipeline.is_finished(reference, stage)]
+    if unfinished:
+        raise SystemExit(f"{run_dir} shares stages {unfinished} with {reference}, which has "
+                         "not finished them here: unpack that run first")
+    copy_stages(reference, run_dir, missing)
+
+
 def shared_from(run_dir: pathlib.Path) -> tuple[pathlib.Path, list[str]]:
     """The run folder whose stages `run_dir` copied (studies.py's variants) and which
     stages; (run_dir, []) when it shares none. Found by its name under RUNS, as the
@@ -119,6 +132,7 @@ def _left_out(run_dir: pathlib.Path) -> set[pathlib.Path]:
     alone; its training state holds every environment's physics (about 4.7 KB per hopper
     environment), which would make the archive hundreds of MB."""
     left_out = {run_dir / stage for stage in shared_from(run_dir)[1]}
+    left_out |= set(run_dir.glob("*.copying"))  # a copy a kill stopped: redone on unpacking
     for checkpoints in run_dir.rglob("checkpoints"):
         steps = [p for p in checkpoints.iterdir() if p.name.isdigit()]
         latest = max(steps, key=lambda p: int(p.name), default=None)
@@ -182,13 +196,11 @@ def unpack(name: str, carried: pathlib.Path) -> None:
     with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as packed:
         packed.extractall(unpacking, filter="data")
     for run_dir in unpacking.iterdir():
-        reference, shared = shared_from(run_dir)
-        missing = [stage for stage in shared if not (run_dir / stage).exists()]
-        if not all((reference / stage).exists() for stage in missing):
+        try:
+            complete_shared(run_dir)
+        except SystemExit:
             shutil.rmtree(unpacking)
-            raise SystemExit(f"{carried} shares stages {missing} with {reference}, which is "
-                             "not here: unpack that run first")
-        copy_stages(reference, run_dir, missing)
+            raise
     (RUNS / name).mkdir(parents=True, exist_ok=True)
     for item in unpacking.iterdir():
         item.rename(RUNS / name / item.name)
@@ -212,7 +224,7 @@ def _train(command: list[str], budget_s: float) -> bool:
 
 def pending_stages(run_dir: pathlib.Path, until: str) -> list[str]:
     """The unfinished stages of the run in `run_dir` up to and including `until`."""
-    names = [name for name, _ in pipeline.stages_for(config_lib.load_run_config(str(run_dir)))]
+    names = [name for name, _ in pipeline.stages_of(config_lib.load_run_config(str(run_dir)))]
     if until not in names:
         raise SystemExit(f"{until!r} is not a stage of {run_dir}; its stages: {names}")
     return [stage for stage in names[:names.index(until) + 1]
@@ -241,9 +253,9 @@ def advance(name: str, env: str, overrides: list[str], budget_s: float,
         if not until:
             _train([f"resume={run_dir}"], budget_s)
         while until and (pending := pending_stages(run_dir, until)):
-            if not _train([f"resume={run_dir}", f"stage={pending[0]}"],
-                          deadline - time.monotonic()):
-                break
+            left = deadline - time.monotonic()
+            if left < 30 or not _train([f"resume={run_dir}", f"stage={pending[0]}"], left):
+                break  # a stage started with seconds left would only be killed
     run_dir = run_folder(name)
     finished = run_dir is not None and pipeline.is_finished(run_dir, until or "report")
     if finished:

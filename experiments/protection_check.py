@@ -156,7 +156,7 @@ def table(tags: list[str], out: pathlib.Path) -> dict:
             raise SystemExit(f"--table {tag}: no {path}")
         raw = json.loads(path.read_text())
         groups, where = raw["groups"], raw["provenance"]
-        source = groups["source"]["tcrl_over_ppo"]
+        source = groups["source"]["tcrl_over_ppo"] or float("nan")  # 0: no selectivity
         rows.append({"tag": tag, "tcrl": raw.get("tcrl", {}),
                      "tcrl_over_ppo": {g: v["tcrl_over_ppo"] for g, v in groups.items()},
                      "deterministic": {g: {name: v[name]["deterministic"] for name in POLICIES}
@@ -200,8 +200,9 @@ def main() -> None:
     parser.add_argument("--out", default=str(common.RESULTS))
     args = parser.parse_args()
     if args.table:
-        if not args.tag:
-            raise SystemExit("--table needs --tag, the name of the table it writes")
+        if not args.tag or args.tag in args.table:
+            raise SystemExit(f"--table needs a --tag other than its inputs' (got "
+                             f"{args.tag!r}): the name of the table it writes")
         result = table(args.table, pathlib.Path(args.out))
         path = common.write(f"protection_{args.tag}", {"provenance": common.provenance(),
                                                        **result}, pathlib.Path(args.out))

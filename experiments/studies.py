@@ -2,7 +2,7 @@
 
     python experiments/studies.py list [STUDY]
     python experiments/studies.py run STUDY [--budget-s 540] [--tar-dir DIR] [--unpack-dir DIR]
-        [--until tcrl|transfer] [--set key=value ...]
+        [--until tcrl] [--set key=value ...]
     python experiments/studies.py table STUDY [--results experiments/results]
 
 A study is a list of runs, each one `experiments/pipeline_run.py` run
@@ -25,9 +25,10 @@ copy is recorded in the run folder's shared_stages.json): run table1 first.
 `run` advances the study's unfinished runs in order within `--budget-s` (one device
 call; a stopped run resumes next time; `--tar-dir` packs each run folder it touched, to
 carry back, and `--unpack-dir` restores each from the carried <name>.tgz (or its parts);
-`--until STAGE` advances each run only through that stage (one `stage=` call per
+`--until tcrl` advances each run only through its TCRL stage (one `stage=` call per
 unfinished stage: a variant whose earlier stages were copied from the reference run),
-to compare variants before paying for their transfer stages; `--set` adds settings to every run of the study, such as checkpoint_env_state=false for
+to compare variants before paying for their transfer stages (a later call without it
+runs their transfer stages and reports); `--set` adds settings to every run of the study, such as checkpoint_env_state=false for
 runs spread over machines that may be taken back: give the same ones for every call,
 the reference run's included). `table` writes results/study_<STUDY>.json and .md: our final returns and
 ratios beside the paper's, runs without a report marked missing.
@@ -230,8 +231,10 @@ def start_from_reference(run: Run, launch: tuple[str, ...] = (),
         raise SystemExit(f"{reference} was configured differently from {run.name} in "
                          f"{differ}: its stages cannot be shared")
     run_dir = pipeline.run_dir_for(config)
-    pipeline_run.copy_stages(reference, run_dir, shared)
+    # Recorded first: a kill mid-copy leaves a run whose next call copies the rest
+    # (complete_shared), not one that trains those stages anew.
     write_json(run_dir / pipeline_run.SHARED, {"from": str(reference), "stages": shared})
+    pipeline_run.complete_shared(run_dir)
     print(f"# {run.name}: stages {', '.join(shared)} copied from {reference}")
     return run_dir
 
@@ -329,8 +332,8 @@ def main() -> None:
     parser.add_argument("--budget-s", type=float, default=540)
     parser.add_argument("--tar-dir", default="")
     parser.add_argument("--unpack-dir", default="")
-    parser.add_argument("--until", default="", choices=("", "tcrl", "transfer"),
-                        help="advance each run only through this stage (variants whose "
+    parser.add_argument("--until", default="", choices=("", "tcrl"),
+                        help="advance each run only through its TCRL stage (variants whose "
                              "earlier stages were copied from the reference run)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="settings added to every run (e.g. checkpoint_env_state=false)")
@@ -371,6 +374,8 @@ def main() -> None:
             tar = str(pathlib.Path(args.tar_dir) / f"{run.name}.tgz") if args.tar_dir else ""
             if args.set and started is not None:
                 pipeline_run.check_saved_overrides(started, run.env, args.set)
+            if started is not None:
+                pipeline_run.complete_shared(started)
             start_from_reference(run, tuple(args.set), study.reference)
             if not pipeline_run.advance(run.name, run.env, [*run.overrides, *args.set], left,
                                         tar, args.until):

@@ -454,7 +454,7 @@ def summarize(evals: list[dict], last_return: np.ndarray, env_steps: int) -> dic
         final = evals[-1]
         for key in (k for k in final if "_return_" in k):  # each group's too
             summary[f"final_{key}"] = mean_std(final[key])
-            best = np.max(np.asarray([e[key] for e in evals]), axis=0)
+            best = np.nanmax(np.asarray([e[key] for e in evals], float), axis=0)
             summary[f"best_{key}"] = mean_std(best)
         summary["final_eval_length_deterministic"] = mean_std(
             final["eval_length_deterministic"])

@@ -144,15 +144,17 @@ def unauthorized_domains(config: config_lib.Config, stage_dir: pathlib.Path) -> 
 def tcrl_eval_env(config: config_lib.Config, source, unauthorized: list
                   ) -> tuple[batched.BatchedEnv, dict[str, int]]:
     """TCRL's evaluation environments and their groups: in each half (deterministic,
-    then sampling) `eval_episodes` source environments, then as many cycling through
-    the unauthorized domains, so that Fig. 6's unauthorized curve is an evaluation of
+    then sampling) `eval_episodes` source environments, then at least as many cycling
+    through the unauthorized domains, rounded up to a whole number of cycles (each
+    domain weighs the same), so that Fig. 6's unauthorized curve is an evaluation of
     the policy as the source's is, not its training episodes."""
-    episodes = config.eval_episodes
+    episodes, count = config.eval_episodes, len(unauthorized)
+    unauthorized_episodes = -(-episodes // count) * count
     half = np.concatenate([np.zeros(episodes, np.int32),
-                           1 + np.arange(episodes, dtype=np.int32) % len(unauthorized)])
+                           1 + np.arange(unauthorized_episodes, dtype=np.int32) % count])
     env = batched.make_env([source, *unauthorized], 1, config.env.episode_length)
     return (env.replace(domain_index=jax.numpy.asarray(np.concatenate([half, half]))),
-            {"source": episodes, "unauthorized": episodes})
+            {"source": episodes, "unauthorized": unauthorized_episodes})
 
 
 def tcrl_starting_policy(config: config_lib.Config, run_dir: pathlib.Path,
@@ -253,6 +255,15 @@ def stages_for(config: config_lib.Config) -> list[tuple[str, callable]]:
         stages += [("tcrl", run_tcrl_stage), ("transfer", run_transfer_stage),
                    ("report", run_report_stage)]
     return stages
+
+
+def stages_of(config: config_lib.Config) -> list[tuple[str, callable]]:
+    """The stages of `config`'s run: the maze pipeline's or `stages_for`."""
+    if config.env.name == config_lib.MAZE:
+        from tcrl_jax import maze_pipeline
+
+        return maze_pipeline.stages_for(config)
+    return stages_for(config)
 
 
 def is_finished(run_dir: pathlib.Path, stage: str) -> bool:

@@ -62,19 +62,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     from tcrl_jax import pipeline  # heavy imports only once the config is valid
 
-    if config.env.name == config_lib.MAZE:
-        from tcrl_jax import maze_pipeline as pipeline_module
-    else:
-        pipeline_module = pipeline
     try:  # before the run folder is touched
-        stages = pipeline.select_stages(pipeline_module.stages_for(config), config.stage,
+        stages = pipeline.select_stages(pipeline.stages_of(config), config.stage,
                                         pathlib.Path(config.resume))
     except config_lib.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     run_dir = pipeline.run_dir_for(config)
     print(f"# run folder: {run_dir}" + (" (resumed)" if config.resume else ""))
-    notice = pipeline.cpu_notice(config) if pipeline_module is pipeline else None
+    notice = pipeline.cpu_notice(config) if config.env.name != config_lib.MAZE else None
     if notice:
         print(notice)
     print(f"# stages: {', '.join(name for name, _ in stages)}")

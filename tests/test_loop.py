@@ -224,9 +224,11 @@ def test_evaluation_groups_split_each_half_by_hand():
         evaluation.split_groups(result, {"source": 1, "other": 1})
 
 
-def test_a_stage_with_evaluation_groups_logs_and_summarizes_each_group(tmp_path):
+@pytest.mark.parametrize("alongside", [False, True])
+def test_a_stage_with_evaluation_groups_logs_and_summarizes_each_group(tmp_path, alongside):
     ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
-    schedule = loop.Schedule(CONFIG.num_collects, 2, CONFIG.steps_per_collect, 256, 0)
+    schedule = loop.Schedule(CONFIG.num_collects, 2, CONFIG.steps_per_collect, 256, 0,
+                             eval_alongside=alongside)
     keys, eval_key = loop.keys_for_seeds(0, 1)
     summary = loop.run_stage(tmp_path / "groups", "test", ppo, ENV, EVAL_ENV, schedule, meta(),
                              keys, eval_key, eval_groups={"main": 1, "other": 1})

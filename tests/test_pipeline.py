@@ -106,6 +106,18 @@ def test_tcrl_evaluates_the_source_and_its_unauthorized_domains_apart(finished_r
         summary["final_eval_unauthorized_return_deterministic"]["mean"])
 
 
+def test_tcrl_evaluation_weighs_every_unauthorized_domain_alike():
+    from tcrl_jax import pipeline
+
+    config = config_lib.parse_overrides(["env=hopper", "preset=smoke", "eval_episodes=4"])
+    unauthorized = [domains.Domain.parse("hopper", f"mass.torso={m}") for m in (1.2, 1.3, 1.4)]
+    eval_env, groups = pipeline.tcrl_eval_env(config, config.source_domain(), unauthorized)
+    # 4 source envs, then 4 rounded up to 2 whole cycles of the 3 domains, per half.
+    assert groups == {"source": 4, "unauthorized": 6}
+    half = [0, 0, 0, 0, 1, 2, 3, 1, 2, 3]
+    np.testing.assert_array_equal(np.asarray(eval_env.domain_index), half + half)
+
+
 def test_tcrl_start_source_starts_each_seed_from_its_source_policy(finished_run, monkeypatch):
     from tcrl_jax import checkpoint, loop, pipeline
     from tcrl_jax.agents.ppo import PPO

@@ -143,12 +143,24 @@ def test_stages_shared_with_a_reference_run_are_carried_by_that_run_alone(
     assert f"{variant.name}/tcrl/summary.json" in names
     assert not any("/source" in name for name in names)
 
+    # A kill mid-copy left a partial stage: not packed; the next call copies it whole.
+    shutil.rmtree(variant / "source")
+    (variant / "source.copying").mkdir()
+    pipeline_run.pack(variant, out / "variant.tgz")
+    with tarfile.open(out / "variant.tgz") as packed:
+        assert not any("copying" in name for name in packed.getnames())
+    pipeline_run.complete_shared(variant)
+    assert json.loads((variant / "source" / "summary.json").read_text()) == {"source": 1}
+    assert not (variant / "source.copying").exists()
+
     shutil.rmtree(runs / "variant")
     shutil.rmtree(runs / "reference")
     with pytest.raises(SystemExit, match="shares stages \\['source'\\] with .*unpack that run"):
         pipeline_run.unpack("variant", out / "variant.tgz")
     assert not (runs / "variant").exists() and list(runs.iterdir()) == []
-    (reference / "source").mkdir(parents=True)
+    (reference / "source").mkdir(parents=True)  # unfinished: no summary.json yet
+    with pytest.raises(SystemExit, match="has not finished them here"):
+        pipeline_run.unpack("variant", out / "variant.tgz")
     (reference / "source" / "summary.json").write_text('{"source": 1}')
     pipeline_run.unpack("variant", out / "variant.tgz")
     assert json.loads((variant / "source" / "summary.json").read_text()) == {"source": 1}
