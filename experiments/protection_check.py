@@ -229,7 +229,7 @@ def main() -> None:
                "domains_per_group": args.domains, "groups": result}
     path = common.write(f"protection_{tag}", payload, pathlib.Path(args.out))
     plot(result, path.with_suffix(".png"),
-         f"{config.env.name} ({config.preset}): policies as they are, per domain group")
+         f"{tag}: policies as they are, per domain group")
     for group, by_policy in result.items():
         print(f"{group:>22} ({by_policy['num_domains']:>2} domains): PPO "
               f"{by_policy['ppo']['deterministic']:8.1f}  TCRL {by_policy['tcrl']['deterministic']:8.1f}"
