@@ -254,8 +254,9 @@ def advance(name: str, env: str, overrides: list[str], budget_s: float,
             _train([f"resume={run_dir}"], budget_s)
         while until and (pending := pending_stages(run_dir, until)):
             left = deadline - time.monotonic()
+            # A stage started with seconds left would only be killed.
             if left < 30 or not _train([f"resume={run_dir}", f"stage={pending[0]}"], left):
-                break  # a stage started with seconds left would only be killed
+                break
     run_dir = run_folder(name)
     finished = run_dir is not None and pipeline.is_finished(run_dir, until or "report")
     if finished:

@@ -87,7 +87,7 @@ def evaluate_groups(config: config_lib.Config, run_dir: pathlib.Path, per_group:
               for name, stage in POLICIES.items()}
     first, indices, agents, policies = 0, [], [], []
     for group, found in groups.items():
-        group_indices = evaluation_indices(first, len(found), per_group)
+        group_indices = evaluation_indices((first, len(found), per_group))
         first += len(found)
         for name in POLICIES:
             for seed in range(config.seeds):

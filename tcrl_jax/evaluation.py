@@ -82,17 +82,12 @@ def split_groups(result: dict, sizes: dict[str, int]) -> dict:
         raise ValueError(f"groups {sizes} do not fill an evaluation half of {half} envs")
     split, first = dict(result), 0
     for index, (group, size) in enumerate(sizes.items()):
-        deterministic = slice(first, first + size)
-        stochastic = slice(half + first, half + first + size)
+        prefix = "eval_" if index == 0 else f"eval_{group}_"
+        measured = {"return": returns} if index else {"return": returns, "length": lengths}
+        for mode, start in (("deterministic", first), ("stochastic", half + first)):
+            for what, values in measured.items():
+                split[f"{prefix}{what}_{mode}"] = values[..., start:start + size].mean(-1)
         first += size
-        if index == 0:
-            split["eval_return_deterministic"] = returns[..., deterministic].mean(-1)
-            split["eval_return_stochastic"] = returns[..., stochastic].mean(-1)
-            split["eval_length_deterministic"] = lengths[..., deterministic].mean(-1)
-            split["eval_length_stochastic"] = lengths[..., stochastic].mean(-1)
-        else:
-            split[f"eval_{group}_return_deterministic"] = returns[..., deterministic].mean(-1)
-            split[f"eval_{group}_return_stochastic"] = returns[..., stochastic].mean(-1)
     return split
 
 

@@ -356,7 +356,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     logger = MetricsLogger(stage_dir, resume_after=resumed_at)
     progress = Progress(name, schedule.total_steps, agents=num_seeds)
     last_return = np.full(num_seeds, np.nan)
-    eval_keys = evaluation.group_keys(list(eval_groups or {"": 0}))
+    eval_keys = evaluation.group_keys(list(eval_groups)) if eval_groups else evaluation.EVAL_KEYS
     evals = _evaluations(logger.previous_rows(), eval_keys)
     if logger.previous_rows():
         last_return[:] = [r["episode_return"] for r in logger.previous_rows()[-num_seeds:]]

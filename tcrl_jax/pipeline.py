@@ -148,12 +148,13 @@ def tcrl_eval_env(config: config_lib.Config, source, unauthorized: list
     through the unauthorized domains, rounded up to a whole number of cycles (each
     domain weighs the same), so that Fig. 6's unauthorized curve is an evaluation of
     the policy as the source's is, not its training episodes."""
+    from tcrl_jax.transfer import evaluation_indices
+
     episodes, count = config.eval_episodes, len(unauthorized)
     unauthorized_episodes = -(-episodes // count) * count
-    half = np.concatenate([np.zeros(episodes, np.int32),
-                           1 + np.arange(unauthorized_episodes, dtype=np.int32) % count])
+    index = evaluation_indices((0, 1, episodes), (1, count, unauthorized_episodes))
     env = batched.make_env([source, *unauthorized], 1, config.env.episode_length)
-    return (env.replace(domain_index=jax.numpy.asarray(np.concatenate([half, half]))),
+    return (env.replace(domain_index=jax.numpy.asarray(index, np.int32)),
             {"source": episodes, "unauthorized": unauthorized_episodes})
 
 
@@ -222,8 +223,10 @@ def planned_env_steps(config: config_lib.Config) -> dict[str, int]:
 
 
 def cpu_notice(config: config_lib.Config) -> str | None:
-    """What a run without an accelerator will cost, and how to get a result in minutes."""
-    if jax.default_backend() != "cpu" or config.preset == "smoke":
+    """What a run without an accelerator will cost, and how to get a result in minutes
+    (None for env=maze, a minute on a CPU)."""
+    if jax.default_backend() != "cpu" or config.preset == "smoke" \
+            or config.env.name == config_lib.MAZE:
         return None
     steps = sum(planned_env_steps(config).values())
     hours = steps / CPU_ENV_STEPS_PER_S / 3600

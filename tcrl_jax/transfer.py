@@ -51,11 +51,12 @@ def agents_of(start: str, group: str, num_seeds: int) -> list[int]:
     return list(range(first, first + num_seeds))
 
 
-def evaluation_indices(first: int, count: int, episodes: int) -> np.ndarray:
-    """The domain index of each of an evaluation's 2 x `episodes` environments: the
-    deterministic half and the sampling half each cycle through domains
-    first .. first + count - 1."""
-    half = first + np.arange(episodes) % count
+def evaluation_indices(*groups: tuple[int, int, int]) -> np.ndarray:
+    """The domain index of each of an evaluation's environments: the deterministic half
+    and the sampling half alike hold, per group (first, count, episodes), `episodes`
+    environments cycling through domains first .. first + count - 1."""
+    half = np.concatenate([first + np.arange(episodes) % count
+                           for first, count, episodes in groups])
     return np.concatenate([half, half])
 
 
@@ -71,7 +72,7 @@ def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, 
         count = len(targets[group])
         shown = min(count, config.transfer.eval_domains)
         train[group] = first[group] + np.arange(config.env.num_source_envs) % count
-        evaluate[group] = evaluation_indices(first[group], shown, config.eval_episodes)
+        evaluate[group] = evaluation_indices((first[group], shown, config.eval_episodes))
     order = [group for _ in STARTS for group in GROUPS for _ in range(config.seeds)]
     return loop.PerSeed.from_indices(env, np.stack([train[g] for g in order])), \
         loop.PerSeed.from_indices(env, np.stack([evaluate[g] for g in order]))
