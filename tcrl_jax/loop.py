@@ -320,8 +320,9 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     `keys` [num_seeds] seed the agents; `policy` (leading seed axis), when given, is
     the starting policy (a fine-tune); `fixed` sets state fields that training reads
     but does not change (TCRL's D_auth), on a fresh start and on a resume: checkpoints
-    leave them out (at the fast preset D_auth is 8.6 MB of a 9 MB TCRL state without
-    environments), so the caller must give the same values again.
+    leave them out (at hopper's fast preset D_auth is 65,536 states x 17 floats x 3 seeds,
+    12.75 MiB, nearly all of a TCRL state without environments), so the caller must give
+    the same values again.
     `eval_groups` (`evaluation.split_groups`'s sizes) splits each evaluation of
     `eval_env` into groups, the first reported as EVAL_KEYS.
     Evaluation keys derive from `eval_key` and the step, so evaluating more or less
