@@ -1,6 +1,11 @@
 """The MuJoCo pipeline end to end on CPU (smoke sizes): source, authorized, tcrl,
 transfer and report; stage skipping, `stage=`, and Table 1's ratios by hand.
-(The randomization stage has its own tests; here the unauthorized domains are a file.)"""
+(The randomization stage has its own tests; here the unauthorized domains are a file.)
+
+On inverted_double_pendulum: the pipeline does not depend on the robot, and its MJX
+programs compile in about 60 % of hopper's time (a PPO smoke run: 60-70 s against 95-118 s
+on 2 CPU cores, 2026-12-16), which decides most of this module's time. Its authorized
+domain changes a geom's size, as hopper's does."""
 
 import csv
 import json
@@ -15,13 +20,17 @@ from tcrl_jax import config as config_lib
 from tcrl_jax import report, train, transfer
 from tcrl_jax.envs import domains
 
+ROBOT = "inverted_double_pendulum"
+
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     listed = root / "unauthorized.json"
-    listed.write_text(json.dumps([domains.Domain.parse("hopper", "mass.torso=1.3").to_json()]))
-    args = ["env=hopper", "preset=smoke", "algo=tcrl", "seeds=1", f"run_root={root}",
+    listed.write_text(json.dumps([domains.Domain.parse(ROBOT, "mass.pole=1.3").to_json()]))
+    # The source stage's settings are test_randomization's, so that its source stage
+    # loads these compiled programs from the session's compilation cache (conftest).
+    args = [f"env={ROBOT}", "preset=smoke", "algo=tcrl", "seeds=2", f"run_root={root}",
             f"domains.unauthorized={listed}", "env.num_unauthorized_domains=1",
             "env.envs_per_domain=4", "authorized_env_steps=512",
             "transfer.env_steps=512"]
@@ -46,12 +55,13 @@ def test_every_stage_runs_and_the_report_holds_finite_ratios(finished_run):
     # The unauthorized targets are fresh draws, not the training domain.
     trained_on = json.loads((run_dir / "tcrl" / "unauthorized_domains.json").read_text())
     assert not any(t in trained_on for t in targets["unauthorized"])
-    # Three starts x two groups x one seed in one program; each agent fine-tuned for the
+    # Three starts x two groups x two seeds in one program; each agent fine-tuned for the
     # attacker's budget, and each start's seed on each group is its own agent.
     summary = json.loads((run_dir / "transfer" / "summary.json").read_text())
-    assert summary["num_seeds"] == 6 and summary["env_steps"] == 512
-    agents = [transfer.agents_of(s, g, 1)[0] for s in transfer.STARTS for g in transfer.GROUPS]
-    assert sorted(agents) == list(range(6))
+    assert summary["num_seeds"] == 12 and summary["env_steps"] == 512
+    agents = [a for s in transfer.STARTS for g in transfer.GROUPS
+              for a in transfer.agents_of(s, g, 2)]
+    assert sorted(agents) == list(range(12))
 
 
 def test_each_transfer_agent_starts_from_its_start_and_seed(finished_run):
@@ -67,11 +77,14 @@ def test_each_transfer_agent_starts_from_its_start_and_seed(finished_run):
     first_kernel = lambda policy: np.asarray(  # noqa: E731
         policy["params"]["actor"]["params"]["features"]["Dense_0"]["kernel"])
     for group in transfer.GROUPS:
-        for start, policy in saved.items():
-            (agent,) = transfer.agents_of(start, group, 1)
-            np.testing.assert_array_equal(first_kernel(starts)[agent], first_kernel(policy)[0])
-        (scratch,) = transfer.agents_of("scratch", group, 1)
-        assert not np.array_equal(first_kernel(starts)[scratch], first_kernel(saved["ppo"])[0])
+        for seed in range(config.seeds):
+            for start, policy in saved.items():
+                agent = transfer.agents_of(start, group, config.seeds)[seed]
+                np.testing.assert_array_equal(first_kernel(starts)[agent],
+                                              first_kernel(policy)[seed])
+            scratch = transfer.agents_of("scratch", group, config.seeds)[seed]
+            assert not np.array_equal(first_kernel(starts)[scratch],
+                                      first_kernel(saved["ppo"])[seed])
 
 
 def test_tcrl_evaluates_the_source_and_its_unauthorized_domains_apart(finished_run):
@@ -93,13 +106,16 @@ def test_tcrl_evaluates_the_source_and_its_unauthorized_domains_apart(finished_r
     np.testing.assert_array_equal(index[:2 * episodes], index[2 * episodes:])
     policy = checkpoint.load_policy(finished_run / "tcrl", ppo.policy_template())
     with (finished_run / "tcrl" / "metrics.csv").open() as handle:
-        last = list(csv.DictReader(handle))[-1]
+        last = list(csv.DictReader(handle))[-config.seeds:]  # one row per seed
+    assert [int(row["seed"]) for row in last] == list(range(config.seeds))
     _, eval_key = loop.keys_for_seeds(config.seed + 4, config.seeds)
     found = evaluation.split_groups(jax.tree.map(np.asarray, loop.evaluate_seeds(
-        ppo, eval_env, policy, jax.random.fold_in(eval_key, int(last["env_steps"])))), groups)
-    for key in ("eval_return_deterministic", "eval_unauthorized_return_deterministic",
-                "eval_unauthorized_return_stochastic"):
-        assert float(last[key]) == pytest.approx(float(found[key][0]), rel=1e-5), key
+        ppo, eval_env, policy, jax.random.fold_in(eval_key, int(last[0]["env_steps"])))),
+        groups)
+    for seed, row in enumerate(last):
+        for key in ("eval_return_deterministic", "eval_unauthorized_return_deterministic",
+                    "eval_unauthorized_return_stochastic"):
+            assert float(row[key]) == pytest.approx(float(found[key][seed]), rel=1e-5), key
     summary = json.loads((finished_run / "tcrl" / "summary.json").read_text())
     report_numbers = json.loads((finished_run / "report" / "transfer.json").read_text())
     assert report_numbers["tcrl_unauthorized_return"] == pytest.approx(
@@ -138,21 +154,23 @@ def test_tcrl_start_source_starts_each_seed_from_its_source_policy(finished_run,
 
 def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(finished_run):
     before = json.loads((finished_run / "transfer" / transfer.START_RETURNS).read_text())
-    assert all(len(values) == 6 for values in before.values())
+    assert all(len(values) == 12 for values in before.values())
     results = json.loads((finished_run / "report" / "transfer.json").read_text())
     assert results["area_from_step_0"]
     curves = report.transfer_curves(finished_run)
     logged = report.agent_curves(finished_run / "transfer", "eval_return_deterministic")
     for start in transfer.STARTS:
         for group in transfer.GROUPS:
-            (agent,) = transfer.agents_of(start, group, 1)
-            value = before["eval_return_deterministic"][agent]
-            assert results["return_before_finetune"][start][group] == pytest.approx(value)
-            steps, values = curves[agent]
-            assert steps[0] == 0 and values[0] == pytest.approx(value)
-            np.testing.assert_array_equal(steps[1:], logged[agent][0])
-            assert results["per_seed"][start][group]["area_per_step"][0] == pytest.approx(
-                report.area_per_step(steps, values))
+            agents = transfer.agents_of(start, group, 2)
+            values_before = [before["eval_return_deterministic"][a] for a in agents]
+            assert results["return_before_finetune"][start][group] == pytest.approx(
+                np.mean(values_before))
+            for seed, (agent, value) in enumerate(zip(agents, values_before)):
+                steps, values = curves[agent]
+                assert steps[0] == 0 and values[0] == pytest.approx(value)
+                np.testing.assert_array_equal(steps[1:], logged[agent][0])
+                assert results["per_seed"][start][group]["area_per_step"][seed] == \
+                    pytest.approx(report.area_per_step(steps, values))
     assert "Before any fine-tuning" in (finished_run / "report.md").read_text()
 
 
@@ -187,8 +205,8 @@ def test_protection_check_evaluates_each_policy_as_a_plain_evaluation_would(fini
         finished_run / "source", ppo.policy_template(), meta))
     num_agents = sum(len(protection_check.POLICIES) * config.seeds for _ in result)
     env = batched.make_env([config.source_domain()], 4, config.env.episode_length)
-    plain = evaluation.evaluate(env, *ppo.evaluation_policies(policy),
-                                jax.random.split(key, num_agents)[0])
+    plain = jax.jit(lambda p, k: evaluation.evaluate(env, *ppo.evaluation_policies(p), k))(
+        policy, jax.random.split(key, num_agents)[0])
     assert result["source"]["ppo"]["deterministic_per_seed"][0] == pytest.approx(
         float(plain["eval_return_deterministic"]), rel=1e-4)
     assert result["source"]["ppo"]["stochastic_per_seed"][0] == pytest.approx(
@@ -197,17 +215,18 @@ def test_protection_check_evaluates_each_policy_as_a_plain_evaluation_would(fini
 
 def test_the_run_folder_holds_the_config_metrics_events_and_summary(finished_run):
     saved = json.loads((finished_run / "config.json").read_text())
-    assert saved["env"]["name"] == "hopper" and saved["preset"] == "smoke"
+    assert saved["env"]["name"] == ROBOT and saved["preset"] == "smoke"
     # How a process is launched is given on each start, not saved with the run.
     assert "distributed" not in saved
-    source = finished_run / "source"  # smoke: 2,048 env steps, logged and evaluated every 1,024
+    source = finished_run / "source"  # smoke: 2,048 env steps per seed, logged and evaluated every 1,024
     rows = list(csv.DictReader((source / "metrics.csv").open()))
-    assert [int(r["env_steps"]) for r in rows] == [1024, 2048]
+    assert [(int(r["env_steps"]), int(r["seed"])) for r in rows] == \
+        [(1024, 0), (1024, 1), (2048, 0), (2048, 1)]
     assert all(float(r["value_loss"]) >= 0 for r in rows)
     assert all(float(r["eval_length_deterministic"]) >= 1 for r in rows)
     assert any((source / "tensorboard").iterdir())
     summary = json.loads((source / "summary.json").read_text())
-    assert summary["env_steps"] == 2048 and summary["num_seeds"] == 1
+    assert summary["env_steps"] == 2048 and summary["num_seeds"] == 2
     assert len(summary["evaluations"]) == 2
 
 
@@ -215,14 +234,14 @@ def test_its_checkpoints_refuse_a_fine_tune_they_do_not_fit(finished_run):
     resumed = config_lib.parse_overrides([f"resume={finished_run}", "distributed.coordinator=h:1",
                                           "distributed.num_processes=2",
                                           "distributed.process_id=1"])
-    assert (resumed.distributed.process_id, resumed.env.name) == (1, "hopper")
+    assert (resumed.distributed.process_id, resumed.env.name) == (1, ROBOT)
     start = [f"init_from={finished_run}", "algo=ppo", "seeds=1"]
-    with pytest.raises(config_lib.ConfigError, match="robot='hopper'.*robot='walker2d'"):
+    with pytest.raises(config_lib.ConfigError, match=f"robot='{ROBOT}'.*robot='walker2d'"):
         config_lib.parse_overrides(["env=walker2d", *start])
     with pytest.raises(config_lib.ConfigError, match="hidden=\\(64, 64\\).*hidden=\\(32, 32\\)"):
-        config_lib.parse_overrides(["env=hopper", "ppo.hidden=32,32", *start])
-    with pytest.raises(config_lib.ConfigError, match="init_from_seed=1: .* holds seeds 0..0"):
-        config_lib.parse_overrides(["env=hopper", "init_from_seed=1", *start])
+        config_lib.parse_overrides([f"env={ROBOT}", "ppo.hidden=32,32", *start])
+    with pytest.raises(config_lib.ConfigError, match="init_from_seed=2: .* holds seeds 0..1"):
+        config_lib.parse_overrides([f"env={ROBOT}", "init_from_seed=2", *start])
 
 
 def test_a_rerun_skips_finished_stages_and_stage_runs_one(finished_run, capsys):

@@ -13,6 +13,8 @@ from tcrl_jax.agents.ppo import PPO
 from tcrl_jax.envs import batched
 
 STEPS = [100, 200, 300, 400]
+# test_pipeline's robot (MJX compiles it fast), whose source stage this module's is.
+ROBOT = "inverted_double_pendulum"
 
 
 @pytest.mark.parametrize("returns, accepted, time, reason", [
@@ -29,8 +31,8 @@ def test_the_screening_rule_on_synthetic_curves(returns, accepted, time, reason)
 
 
 def tiny_config(**changes) -> config_lib.Config:
-    args = ["preset=smoke", "algo=tcrl", "seeds=2", "ppo.total_env_steps=1024",
-            "randomization.candidates_per_round=2", "randomization.max_rounds=1",
+    # The source stage's settings are test_pipeline's (its compiled programs are reused).
+    args = [f"env={ROBOT}", "preset=smoke", "algo=tcrl", "seeds=2", "randomization.candidates_per_round=2", "randomization.max_rounds=1",
             "randomization.threshold_fraction=1.0", "randomization.eval_every=512",
             "env.num_unauthorized_domains=1", "env.envs_per_domain=4"]
     return config_lib.parse_overrides(args + [f"{k}={v}" for k, v in changes.items()])
@@ -76,8 +78,8 @@ def test_the_sweep_equals_sequential_fine_tunes_with_the_same_keys(screened):
 
 def test_the_artifact_records_every_candidate_and_round_trips(screened, tmp_path):
     config, run_dir, artifact = screened
-    assert artifact["robot"] == "hopper" and artifact["tau"] == 0.8
-    assert artifact["threshold_env_steps"] == 1024
+    assert artifact["robot"] == ROBOT and artifact["tau"] == 0.7
+    assert artifact["threshold_env_steps"] == 2048
     for entry in artifact["accepted"] + artifact["rejected"]:
         assert {"domain", "converge_time", "f_r", "reason", "policy_seed", "round"} <= set(entry)
     # Rerun: finished rounds are read back, not retrained; the decisions are the same.
@@ -90,16 +92,16 @@ def test_the_artifact_records_every_candidate_and_round_trips(screened, tmp_path
     # filter=false: the first candidates, unscreened; the TCRL stage reads them.
     unscreened = tiny_config(**{"randomization.filter": "false"})
     randomization.run_randomization_stage(unscreened, tmp_path)
-    (domain,) = randomization.accepted_domains(tmp_path, "hopper", 1)
+    (domain,) = randomization.accepted_domains(tmp_path, ROBOT, 1)
     assert domain == randomization.sample_candidates(unscreened, 0)[0]
     path = tmp_path / "randomization" / randomization.ARTIFACT
     loaded = tiny_config(**{"domains.unauthorized": str(path)}).unauthorized_domains()
     assert loaded == [domain]
-    with pytest.raises(randomization.ScreeningError, match="robot 'hopper', but env=walker2d"):
+    with pytest.raises(randomization.ScreeningError, match=f"robot '{ROBOT}', but env=walker2d"):
         randomization.accepted_domains(tmp_path, "walker2d", 1)
     with pytest.raises(randomization.ScreeningError, match="1 accepted domains; 3 needed"):
-        randomization.accepted_domains(tmp_path, "hopper", 3)
-    with pytest.raises(config_lib.ConfigError, match="a domain of robot 'hopper'"):
+        randomization.accepted_domains(tmp_path, ROBOT, 3)
+    with pytest.raises(config_lib.ConfigError, match=f"a domain of robot '{ROBOT}'"):
         tiny_config(**{"env": "walker2d", "domains.unauthorized": str(path)})
 
 
