@@ -2,10 +2,7 @@
 transfer and report; stage skipping, `stage=`, and Table 1's ratios by hand.
 (The randomization stage has its own tests; here the unauthorized domains are a file.)
 
-On inverted_double_pendulum: the pipeline does not depend on the robot, and its MJX
-programs compile in about 60 % of hopper's time (a PPO smoke run: 60-70 s against 95-118 s
-on 2 CPU cores, 2026-12-16), which decides most of this module's time. Its authorized
-domain changes a geom's size, as hopper's does."""
+On smoke_run.ROBOT, inverted_double_pendulum (smoke_run.py says why)."""
 
 import csv
 import json
@@ -19,8 +16,7 @@ import pytest
 from tcrl_jax import config as config_lib
 from tcrl_jax import report, train, transfer
 from tcrl_jax.envs import domains
-
-ROBOT = "inverted_double_pendulum"
+from smoke_run import ROBOT, SEEDS, SOURCE_SETTINGS
 
 
 @pytest.fixture(scope="module")
@@ -28,12 +24,8 @@ def finished_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     listed = root / "unauthorized.json"
     listed.write_text(json.dumps([domains.Domain.parse(ROBOT, "mass.pole=1.3").to_json()]))
-    # The source stage's settings are test_randomization's, so that its source stage
-    # loads these compiled programs from the session's compilation cache (conftest).
-    args = [f"env={ROBOT}", "preset=smoke", "algo=tcrl", "seeds=2", f"run_root={root}",
-            f"domains.unauthorized={listed}", "env.num_unauthorized_domains=1",
-            "env.envs_per_domain=4", "authorized_env_steps=512",
-            "transfer.env_steps=512"]
+    args = [*SOURCE_SETTINGS, f"run_root={root}", f"domains.unauthorized={listed}",
+            "authorized_env_steps=512", "transfer.env_steps=512"]
     assert train.main(args) == 0
     (run_dir,) = [p for p in root.iterdir() if p.is_dir()]
     return run_dir
@@ -60,7 +52,7 @@ def test_every_stage_runs_and_the_report_holds_finite_ratios(finished_run):
     summary = json.loads((run_dir / "transfer" / "summary.json").read_text())
     assert summary["num_seeds"] == 12 and summary["env_steps"] == 512
     agents = [a for s in transfer.STARTS for g in transfer.GROUPS
-              for a in transfer.agents_of(s, g, 2)]
+              for a in transfer.agents_of(s, g, SEEDS)]
     assert sorted(agents) == list(range(12))
 
 
@@ -161,7 +153,7 @@ def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(fin
     logged = report.agent_curves(finished_run / "transfer", "eval_return_deterministic")
     for start in transfer.STARTS:
         for group in transfer.GROUPS:
-            agents = transfer.agents_of(start, group, 2)
+            agents = transfer.agents_of(start, group, SEEDS)
             values_before = [before["eval_return_deterministic"][a] for a in agents]
             assert results["return_before_finetune"][start][group] == pytest.approx(
                 np.mean(values_before))
@@ -218,7 +210,8 @@ def test_the_run_folder_holds_the_config_metrics_events_and_summary(finished_run
     assert saved["env"]["name"] == ROBOT and saved["preset"] == "smoke"
     # How a process is launched is given on each start, not saved with the run.
     assert "distributed" not in saved
-    source = finished_run / "source"  # smoke: 2,048 env steps per seed, logged and evaluated every 1,024
+    # smoke: 2,048 env steps per seed, logged and evaluated every 1,024
+    source = finished_run / "source"
     rows = list(csv.DictReader((source / "metrics.csv").open()))
     assert [(int(r["env_steps"]), int(r["seed"])) for r in rows] == \
         [(1024, 0), (1024, 1), (2048, 0), (2048, 1)]

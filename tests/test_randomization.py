@@ -11,10 +11,9 @@ from tcrl_jax import checkpoint, loop, pipeline, randomization
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
 from tcrl_jax.envs import batched
+from smoke_run import ROBOT, SOURCE_SETTINGS
 
 STEPS = [100, 200, 300, 400]
-# test_pipeline's robot (MJX compiles it fast), whose source stage this module's is.
-ROBOT = "inverted_double_pendulum"
 
 
 @pytest.mark.parametrize("returns, accepted, time, reason", [
@@ -31,10 +30,9 @@ def test_the_screening_rule_on_synthetic_curves(returns, accepted, time, reason)
 
 
 def tiny_config(**changes) -> config_lib.Config:
-    # The source stage's settings are test_pipeline's (its compiled programs are reused).
-    args = [f"env={ROBOT}", "preset=smoke", "algo=tcrl", "seeds=2", "randomization.candidates_per_round=2", "randomization.max_rounds=1",
-            "randomization.threshold_fraction=1.0", "randomization.eval_every=512",
-            "env.num_unauthorized_domains=1", "env.envs_per_domain=4"]
+    args = [*SOURCE_SETTINGS, "randomization.candidates_per_round=2",
+            "randomization.max_rounds=1", "randomization.threshold_fraction=1.0",
+            "randomization.eval_every=512"]
     return config_lib.parse_overrides(args + [f"{k}={v}" for k, v in changes.items()])
 
 
