@@ -51,10 +51,10 @@ SCRIPT = textwrap.dedent("""
                        PointReach(num_envs), PointReach(4), schedule, meta, keys, eval_key)
 """)
 
-def launch(out: pathlib.Path, collects: int, processes: int) -> None:
-    """Run SCRIPT as a job of `processes` processes (2 CPU devices each; one process:
-    1 device) and wait. The resuming job loads the first one's compiled programs from
-    jax's persistent cache, beside `out`."""
+def start(out: pathlib.Path, collects: int, processes: int) -> list[subprocess.Popen]:
+    """Start SCRIPT as a job of `processes` processes (2 CPU devices each; one process:
+    1 device). The resuming job loads the first one's compiled programs from jax's
+    persistent cache, beside `out` (process 0's: only it writes there)."""
     devices = 2 if processes > 1 else 1
     env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
            "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(out.parent / "xla_cache"),
@@ -66,10 +66,13 @@ def launch(out: pathlib.Path, collects: int, processes: int) -> None:
             probe.bind(("localhost", 0))
             coordinator = f"localhost:{probe.getsockname()[1]}"
     script = f"LAYOUTS = {LAYOUTS!r}\n" + SCRIPT
-    jobs = [subprocess.Popen([sys.executable, "-c", script, str(out), str(collects),
-                              coordinator, str(processes), str(rank)], env=env, stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, text=True)
+    return [subprocess.Popen([sys.executable, "-c", script, str(out), str(collects),
+                              coordinator, str(processes), str(rank)], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
             for rank in range(processes)]
+
+
+def wait(jobs: list[subprocess.Popen]) -> None:
     for rank, job in enumerate(jobs):
         output, _ = job.communicate(timeout=600)
         assert job.returncode == 0, f"process {rank}:\n{output[-3000:]}"
@@ -88,13 +91,16 @@ def final_policy(stage_dir: pathlib.Path, num_seeds: int, num_envs: int) -> dict
 
 def test_two_processes_resumed_equal_one_process(tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
-    launch(one, 4, processes=1)
-    launch(two, 2, processes=2)
+    # The reference and the first two-process job side by side: compilation, mostly
+    # on one core per process, is most of their time.
+    reference = start(one, 4, processes=1)
+    wait(start(two, 2, processes=2))
+    wait(reference)
     for num_seeds, num_envs in LAYOUTS:
         stage = two / f"{num_seeds}x{num_envs}"
         assert json.loads((stage / "summary.json").read_text())["env_steps"] == 2 * num_envs * 8
         (stage / "summary.json").unlink()  # unfinished again: the next job resumes it
-    launch(two, 4, processes=2)
+    wait(start(two, 4, processes=2))
 
     for num_seeds, num_envs in LAYOUTS:
         stage_one, stage_two = (d / f"{num_seeds}x{num_envs}" for d in (one, two))

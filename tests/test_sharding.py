@@ -60,27 +60,47 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def run_on_four_devices(*args: str) -> str:
+CASES = {"ppo_environments_split": ("point", "1", "8"),
+         "ppo_seeds_split": ("point", "4", "2"),
+         "tcrl_environments_split": ("tcrl", "1", "8")}
+
+
+@pytest.fixture(scope="module")
+def four_device_runs():
+    """Every case's fresh Python started at once: each spends most of its time
+    compiling, on one core, so on a 2-core machine they overlap."""
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
            "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
-    done = subprocess.run([sys.executable, "-c", SCRIPT, *args], env=env, capture_output=True,
-                          text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return done.stdout
+    jobs = {name: subprocess.Popen([sys.executable, "-c", SCRIPT, *args], env=env,
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for name, args in CASES.items()}
+    yield jobs
+    for job in jobs.values():
+        job.kill()
+        job.communicate()
 
 
-def test_ppo_with_environments_split_over_four_devices_equals_one_device():
-    assert "environments split 2 per device" in run_on_four_devices("point", "1", "8")
+def output(jobs: dict, name: str) -> str:
+    """The stdout of case `name`, once it finished without error."""
+    stdout, stderr = jobs[name].communicate(timeout=600)
+    assert jobs[name].returncode == 0, stderr[-3000:]
+    return stdout
 
 
-def test_many_runs_of_few_environments_are_split_by_seed():
+def test_ppo_with_environments_split_over_four_devices_equals_one_device(four_device_runs):
+    assert "environments split 2 per device" in output(four_device_runs,
+                                                       "ppo_environments_split")
+
+
+def test_many_runs_of_few_environments_are_split_by_seed(four_device_runs):
     # 4 seeds of 2 environments: 2 does not divide by 4, so the seed axis is split.
-    assert "seeds split 1 per device" in run_on_four_devices("point", "4", "2")
+    assert "seeds split 1 per device" in output(four_device_runs, "ppo_seeds_split")
 
 
-def test_tcrl_split_over_four_devices_equals_one_device():
-    assert "environments split 2 per device" in run_on_four_devices("tcrl", "1", "8")
+def test_tcrl_split_over_four_devices_equals_one_device(four_device_runs):
+    assert "environments split 2 per device" in output(four_device_runs,
+                                                       "tcrl_environments_split")
 
 
 def test_split_axis_and_mesh_size_checks():
