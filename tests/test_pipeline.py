@@ -16,7 +16,9 @@ import pytest
 from tcrl_jax import config as config_lib
 from tcrl_jax import report, train, transfer
 from tcrl_jax.envs import domains
-from smoke_run import ROBOT, SEEDS, SOURCE_SETTINGS
+from smoke_run import SAME_WORKER, ROBOT, SEEDS, SOURCE_SETTINGS
+
+pytestmark = SAME_WORKER
 
 
 @pytest.fixture(scope="module")

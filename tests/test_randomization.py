@@ -11,7 +11,9 @@ from tcrl_jax import checkpoint, loop, pipeline, randomization
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
 from tcrl_jax.envs import batched
-from smoke_run import ROBOT, SOURCE_SETTINGS
+from smoke_run import SAME_WORKER, ROBOT, SOURCE_SETTINGS
+
+pytestmark = SAME_WORKER
 
 STEPS = [100, 200, 300, 400]
 
