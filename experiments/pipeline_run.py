@@ -4,8 +4,9 @@
         [--set key=value ...] [--tar OUT.tgz] [--unpack CARRIED.tgz]
 
 Starts `python -m tcrl_jax.train env=<env> <key=value...>` in experiments/runs/<name>/
-(git-ignored), or resumes the run found there, and stops it after `--budget-s` seconds
-(a killed stage resumes from its last checkpoint next time). So a 10-minute device call
+(git-ignored), or resumes the run found there, and stops it within `--budget-s` seconds
+(asked to stop 30 s before the end, it checkpoints the step it reached; killed at the
+end, it resumes from its last checkpoint next time). So a 10-minute device call
 advances the run, and the next call carries the folder back: `--tar` packs it for $OUT
 (`pack`: the latest checkpoint of each stage, of a finished stage only its policy, in
 parts of at most 15 MiB, the most a device call returns per file); the next call
@@ -208,18 +209,41 @@ def unpack(name: str, carried: pathlib.Path) -> None:
     print(f"# {run_folder(name)} unpacked from {len(parts)} file(s)")
 
 
+# Seconds before the budget's end at which the run is asked to stop (SIGTERM): it
+# finishes the compiled chunk in flight and checkpoints that step (tcrl_jax/stopping.py).
+# Past the budget it is killed, and resumes from its last checkpoint.
+STOP_NOTICE_S = 30
+
+
+def run_within(argv: list[str], budget_s: float,
+               notice_s: float = STOP_NOTICE_S) -> tuple[str, int]:
+    """Run `argv` for at most `budget_s` seconds: SIGTERM `notice_s` before the end
+    (at most half the budget), SIGKILL at the end. Returns how it ended ("finished",
+    "asked to stop" or "killed") and its exit status."""
+    child = subprocess.Popen(argv, cwd=ROOT, env=CHILD_ENV)
+    notice = min(notice_s, budget_s / 2)
+    try:
+        return "finished", child.wait(timeout=max(budget_s - notice, 1))
+    except subprocess.TimeoutExpired:
+        child.terminate()
+    try:
+        return "asked to stop", child.wait(timeout=max(notice, 1))
+    except subprocess.TimeoutExpired:
+        child.kill()
+        return "killed", child.wait()
+
+
 def _train(command: list[str], budget_s: float) -> bool:
     """`python -m tcrl_jax.train <command>` for at most `budget_s` seconds; True if it
     finished with status 0."""
     print("# python -m tcrl_jax.train " + " ".join(command), flush=True)
-    try:
-        status = subprocess.run([sys.executable, "-m", "tcrl_jax.train", *command],
-                                cwd=ROOT, timeout=max(budget_s, 1), env=CHILD_ENV).returncode
-    except subprocess.TimeoutExpired:
-        print(f"# stopped after the budget of {budget_s:.0f} s; run again to resume")
-        return False
-    print(f"# train exited with status {status}")
-    return status == 0
+    how, status = run_within([sys.executable, "-m", "tcrl_jax.train", *command], budget_s)
+    if how == "finished":
+        print(f"# train exited with status {status}")
+        return status == 0
+    print(f"# {how} within the budget of {budget_s:.0f} s (status {status}); run again to "
+          "resume from its last checkpoint")
+    return False
 
 
 def pending_stages(run_dir: pathlib.Path, until: str) -> list[str]:

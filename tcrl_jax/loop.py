@@ -10,7 +10,8 @@ waits for its evaluation, and a due checkpoint (the state of its step) for the r
 up to its step, so that a resume finds every row before its checkpoint. A stage folder
 with a `summary.json` is finished; one with checkpoints resumes from the latest,
 dropping metrics rows logged after it, so a resumed run writes what an
-uninterrupted one would.
+uninterrupted one would. A stop asked for by a signal (`stopping.py`) ends the stage
+after the chunk in flight, with a checkpoint of its step.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from tcrl_jax import checkpoint, evaluation, sharding
+from tcrl_jax import checkpoint, evaluation, sharding, stopping
 from tcrl_jax.agents.trainer import Evaluation
 from tcrl_jax.logging import MetricsLogger, Progress, write_json
 
@@ -414,6 +415,14 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
                 ckpts.save(ckpt_step, ckpt_state.replace(**not_saved))
                 due = [d for d in due if d[0] > ckpt_step]
             progress.update(step, _finite_mean(last_return))
+            signum = stopping.asked() if not last else 0
+            if signum:  # every row up to `step` logged, then its checkpoint
+                evaluator.flush()
+                results.update(evaluator.completed())
+                log_ready()
+                if ckpts.latest_step() != step:
+                    ckpts.save(step, state.replace(**not_saved))
+                raise stopping.Stopped(name, step, signum)
     finally:
         progress.close()
         logger.close()

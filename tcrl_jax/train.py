@@ -18,7 +18,7 @@ import sys
 from typing import Sequence
 
 from tcrl_jax import config as config_lib
-from tcrl_jax import sharding
+from tcrl_jax import sharding, stopping
 
 USAGE = """usage: python -m tcrl_jax.train [key=value ...]
 
@@ -40,6 +40,23 @@ def usage() -> str:
     keys = "\n".join(f"                      {k}" for k in config_lib.allowed_keys())
     return USAGE.format(algos=", ".join(config_lib.ALGOS), robots=", ".join(sorted(registry.ROBOTS)),
                         presets=", ".join(sorted(config_lib.PRESETS)), keys=keys)
+
+
+def run_stages(config: config_lib.Config, run_dir: pathlib.Path, stages) -> None:
+    """Run `stages` ((name, function) pairs) of the run in `run_dir`, in order."""
+    for name, run in stages:
+        if name == "report" and not sharding.is_primary():
+            summary = {}  # the report reads files and computes nothing on the devices
+        else:
+            summary = run(config, run_dir)
+        sharding.barrier(f"stage {name}")  # the next stage reads what process 0 wrote
+        final = summary.get("final_eval_return_deterministic")
+        if final is None:
+            print(f"# {name} stage done")
+            continue
+        print(f"# {name} stage done: {summary['env_steps']:,} env steps, final deterministic "
+              f"evaluation return {final['mean']:.2f} ± {final['std']:.2f} over "
+              f"{summary['num_seeds']} seed(s)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -74,19 +91,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if notice:
         print(notice)
     print(f"# stages: {', '.join(name for name, _ in stages)}")
-    for name, run in stages:
-        if name == "report" and not sharding.is_primary():
-            summary = {}  # the report reads files and computes nothing on the devices
-        else:
-            summary = run(config, run_dir)
-        sharding.barrier(f"stage {name}")  # the next stage reads what process 0 wrote
-        final = summary.get("final_eval_return_deterministic")
-        if final is None:
-            print(f"# {name} stage done")
-            continue
-        print(f"# {name} stage done: {summary['env_steps']:,} env steps, final deterministic "
-              f"evaluation return {final['mean']:.2f} ± {final['std']:.2f} over "
-              f"{summary['num_seeds']} seed(s)")
+    try:
+        with stopping.requests():  # a stop checkpoints and ends the stage
+            run_stages(config, run_dir, stages)
+    except stopping.Stopped as stop:
+        print(f"# {stop}; resume with: python -m tcrl_jax.train resume={run_dir}")
+        return 128 + stop.signum  # the shell's status for a signal's termination
     return 0
 
 

@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import json
+import signal
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from point_reach import PointReach
-from tcrl_jax import checkpoint, evaluation, logging, loop
+from tcrl_jax import checkpoint, evaluation, logging, loop, stopping
 from tcrl_jax.envs import maze
 from tcrl_jax.agents.ppo import PPO, PPOConfig
 
@@ -25,10 +26,10 @@ def meta(num_seeds=1, hidden=(16, 16), robot="point"):
 
 
 def run(stage_dir, num_seeds=1, seed=0, policy=None, eval_every=128, env_state=True,
-        alongside=False):
+        alongside=False, checkpoint_every=128):
     ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
-    schedule = loop.Schedule(CONFIG.num_collects, 2, CONFIG.steps_per_collect, eval_every, 128,
-                             env_state, alongside)
+    schedule = loop.Schedule(CONFIG.num_collects, 2, CONFIG.steps_per_collect, eval_every,
+                             checkpoint_every, env_state, alongside)
     keys, eval_key = loop.keys_for_seeds(seed, num_seeds)
     return loop.run_stage(stage_dir, "test", ppo, ENV, EVAL_ENV, schedule, meta(num_seeds),
                           keys, eval_key, policy)
@@ -105,6 +106,44 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypat
         assert resumed[key] == through[key]
     # A finished stage is skipped, not retrained.
     assert run(stopped) == json.loads((stopped / loop.SUMMARY).read_text())
+
+
+@pytest.mark.parametrize("alongside", [False, True])
+def test_a_signal_stops_the_stage_with_a_checkpoint_of_the_step_it_reached(
+        tmp_path, monkeypatch, alongside):
+    # Checkpoints only at the end: the stop's checkpoint is the only one before it.
+    through = run(tmp_path / "through", alongside=alongside, checkpoint_every=0)
+    original_update = logging.Progress.update
+
+    def update_then_signal(self, step, episode_return):
+        original_update(self, step, episode_return)
+        if step == 256:  # as the chunk that reached 256 steps ends
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(logging.Progress, "update", update_then_signal)
+    stopped = tmp_path / "stopped"
+    with stopping.requests(), pytest.raises(stopping.Stopped) as stop:
+        run(stopped, alongside=alongside, checkpoint_every=0)
+    monkeypatch.setattr(logging.Progress, "update", original_update)
+    assert (stop.value.env_steps, stop.value.signum) == (256, signal.SIGTERM)
+    assert checkpoint.Checkpoints(stopped, meta()).latest_step() == 256
+    assert not (stopped / loop.SUMMARY).exists()
+    assert [int(r["env_steps"]) for r in read_rows(stopped)] == [128, 256]
+    resumed = run(stopped, alongside=alongside, checkpoint_every=0)
+    assert read_rows(stopped) == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
+
+
+def test_signal_handlers_ask_once_then_act_and_are_restored_after():
+    before = signal.getsignal(signal.SIGINT)
+    with stopping.requests():
+        assert stopping.asked() == 0
+        signal.raise_signal(signal.SIGINT)
+        assert stopping.asked() == signal.SIGINT
+        with pytest.raises(KeyboardInterrupt):  # a second Ctrl-C interrupts at once
+            signal.raise_signal(signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) is before
+    assert stopping.asked() == 0
 
 
 def test_fixed_fields_stay_out_of_checkpoints_and_a_resume_sets_them_again(

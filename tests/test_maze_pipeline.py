@@ -4,11 +4,12 @@ paper's Section 5.2, the report, stage skipping and resumption."""
 import json
 import pathlib
 import shutil
+import signal
 
 import pytest
 
 from tcrl_jax import config as config_lib
-from tcrl_jax import train
+from tcrl_jax import logging, train
 from tcrl_jax.envs import maze
 from tcrl_jax.logging import read_metrics
 
@@ -77,3 +78,32 @@ def test_a_rerun_skips_finished_stages_and_an_unfinished_one_is_redone(run_dir, 
 def test_bad_maze_settings_are_refused_before_anything_runs(args, message):
     with pytest.raises(config_lib.ConfigError, match=message):
         config_lib.parse_overrides(args)
+
+
+def test_sigterm_stops_the_run_with_a_checkpoint_that_a_resume_goes_on_from(
+        run_dir, tmp_path, monkeypatch, capsys):
+    """The CLI under SIGTERM (what pipeline_run sends at its budget): the stage in
+    flight ends at the next chunk with a checkpoint (the maze preset has no periodic
+    ones), the run exits with 128 + 15, and a resume trains as the uninterrupted run did."""
+    update = logging.Progress.update
+
+    def update_then_signal(self, step, episode_return):
+        update(self, step, episode_return)
+        if self.stage == "source" and step >= 2 * 4800:
+            monkeypatch.setattr(logging.Progress, "update", update)
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(logging.Progress, "update", update_then_signal)
+    assert train.main(["env=maze", f"run_root={tmp_path}"]) == 128 + signal.SIGTERM
+    (stopped,) = tmp_path.iterdir()
+    out = capsys.readouterr().out
+    assert "source stage stopped by SIGTERM" in out and f"resume={stopped}" in out
+    assert not (stopped / "source" / "summary.json").exists()
+    assert not (stopped / "authorized").exists()  # no later stage started
+    steps = [r["env_steps"] for r in read_metrics(stopped / "source" / "metrics.csv")[1]]
+    (saved,) = [p.name for p in (stopped / "source" / "checkpoints").iterdir() if p.is_dir()]
+    assert int(saved) == steps[-1] < 48_000
+    assert train.main([f"resume={stopped}"]) == 0
+    for stage in ("source", "tcrl", "transfer/unauthorized"):
+        assert (read_metrics(stopped / stage / "metrics.csv")
+                == read_metrics(run_dir / stage / "metrics.csv")), stage

@@ -5,6 +5,7 @@ import json
 import pathlib
 import shutil
 import sys
+import time
 
 import jax
 import numpy as np
@@ -215,3 +216,17 @@ def test_advance_until_a_stage_runs_each_unfinished_stage_up_to_it_in_turn(
     calls.clear()
     assert pipeline_run.advance("variant", "hopper", [], 60, until="tcrl")  # nothing to run
     assert calls == []
+
+
+@pytest.mark.parametrize("child, how, status", [
+    ("pass", "finished", 0),
+    # A run that checkpoints on SIGTERM and exits as tcrl_jax.train does.
+    ("signal.signal(signal.SIGTERM, lambda *a: sys.exit(143)); time.sleep(30)",
+     "asked to stop", 143),
+    ("signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(30)", "killed", -9),
+])
+def test_a_run_is_asked_to_stop_before_its_budget_and_killed_at_its_end(child, how, status):
+    started = time.monotonic()
+    argv = [sys.executable, "-c", f"import signal, sys, time; {child}"]
+    assert pipeline_run.run_within(argv, budget_s=4, notice_s=2) == (how, status)
+    assert time.monotonic() - started < 10

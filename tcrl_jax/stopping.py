@@ -1,0 +1,65 @@
+"""Stopping a run cleanly on SIGTERM or SIGINT (Ctrl-C).
+
+Within `requests()`, either signal only marks a stop as asked for: the stage's loop
+finishes the compiled chunk in flight, logs its rows, writes a checkpoint of that step
+and raises `Stopped`, so that a stop loses no training instead of everything since the
+last periodic checkpoint (at `preset=fast`, up to 2M env steps per agent). A second
+signal of the same kind acts at once (its default: terminate, or KeyboardInterrupt).
+
+In a multi-process job every process follows process 0's signal, which it learns at
+the end of each chunk, so that all of them stop at the same step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+
+from tcrl_jax import sharding
+
+SIGNALS = (signal.SIGTERM, signal.SIGINT)
+_asked: list[int] = []  # the signal numbers received within `requests()`
+
+
+class Stopped(Exception):
+    """A stage stopped by a signal after writing a checkpoint at `env_steps`."""
+
+    def __init__(self, stage: str, env_steps: int, signum: int):
+        super().__init__(f"the {stage} stage stopped by {signal.Signals(signum).name} at "
+                         f"{env_steps:,} env steps, after writing a checkpoint there")
+        self.stage, self.env_steps, self.signum = stage, env_steps, signum
+
+
+def _ask(signum: int, frame) -> None:
+    _asked.append(signum)
+    print(f"\n# {signal.Signals(signum).name}: stopping after the chunk in flight, with a "
+          "checkpoint; the same signal again stops at once", file=sys.stderr, flush=True)
+    signal.signal(signum, signal.SIG_DFL if signum == signal.SIGTERM
+                  else signal.default_int_handler)
+
+
+@contextlib.contextmanager
+def requests():
+    """Signals within it ask for a stop. Outside the main thread, where Python cannot
+    handle signals, it changes nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.getsignal(s) for s in SIGNALS}
+    _asked.clear()
+    for s in SIGNALS:
+        signal.signal(s, _ask)
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        _asked.clear()
+
+
+def asked() -> int:
+    """The signal that asked for a stop (0: none); process 0's in a multi-process job
+    (a collective: every process must call it at the same point)."""
+    return sharding.agree(_asked[0] if _asked else 0)
