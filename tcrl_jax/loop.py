@@ -398,30 +398,25 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             collects += chunk
             step = collects * schedule.steps_per_collect
             rows = _seed_rows(sharding.to_host(metrics), last_return, eval_keys)
+            progress.update(step, _finite_mean(last_return))
             last = collects == schedule.total_collects
+            signum = 0 if last else stopping.asked()
             evaluated = last or Schedule._crossed(schedule.eval_every, before, step)
             if evaluated:
                 evaluator.start(state, jax.random.fold_in(eval_key, step), step)
-            if last:
+            if last or signum:  # every row up to `step` logged before it ends
                 evaluator.flush()
             waiting.append((step, rows, evaluated))
             results.update(evaluator.completed())
             log_ready()
-            if last or Schedule._crossed(schedule.checkpoint_every, before, step):
+            if last or signum or Schedule._crossed(schedule.checkpoint_every, before, step):
                 due = due[:1] + [(step, state)]
             ready = [d for d in due if not waiting or d[0] < waiting[0][0]]
             if ready:
                 ckpt_step, ckpt_state = ready[-1]
                 ckpts.save(ckpt_step, ckpt_state.replace(**not_saved))
                 due = [d for d in due if d[0] > ckpt_step]
-            progress.update(step, _finite_mean(last_return))
-            signum = stopping.asked() if not last else 0
-            if signum:  # every row up to `step` logged, then its checkpoint
-                evaluator.flush()
-                results.update(evaluator.completed())
-                log_ready()
-                if ckpts.latest_step() != step:
-                    ckpts.save(step, state.replace(**not_saved))
+            if signum:  # its checkpoint is written: the stop loses nothing
                 raise stopping.Stopped(name, step, signum)
     finally:
         progress.close()

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 import sys
-from typing import Sequence
+from typing import Callable, Sequence
 
 from tcrl_jax import config as config_lib
 from tcrl_jax import sharding, stopping
@@ -42,7 +42,8 @@ def usage() -> str:
                         presets=", ".join(sorted(config_lib.PRESETS)), keys=keys)
 
 
-def run_stages(config: config_lib.Config, run_dir: pathlib.Path, stages) -> None:
+def run_stages(config: config_lib.Config, run_dir: pathlib.Path,
+               stages: Sequence[tuple[str, Callable]]) -> None:
     """Run `stages` ((name, function) pairs) of the run in `run_dir`, in order."""
     for name, run in stages:
         if name == "report" and not sharding.is_primary():
