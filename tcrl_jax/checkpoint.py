@@ -167,20 +167,37 @@ def find_checkpoints(path: str | pathlib.Path) -> pathlib.Path:
                           "checkpoints/ and in source/checkpoints/)")
 
 
-def load_policy(path: str | pathlib.Path, policy_template: dict,
-                expected: CheckpointMeta | None = None, step: int | None = None) -> dict:
-    """The saved `policy()` (PPO: `{"params", "obs_stats"}`; DQN: `{"params"}`) with a
-    leading seed axis, from the latest (or given) step under `path`. `policy_template`
-    is one seed's structure (the trainer's `policy_template()`); `expected`, when given, is checked against the
-    checkpoint's metadata before anything is read."""
+def check_loadable(path: str | pathlib.Path, expected: CheckpointMeta | None = None,
+                   num_seeds: int | None = None) -> tuple[pathlib.Path, CheckpointMeta, int]:
+    """The checkpoints folder under `path`, its metadata and latest completed step, once
+    the metadata fits `expected` (and holds `num_seeds` seeds, when given): a
+    CheckpointError names the first mismatch. Reads no arrays."""
     directory = find_checkpoints(path)
     meta = read_meta(directory)
     if expected is not None:
         expected.check_compatible(meta, str(directory))
+    if num_seeds is not None and meta.num_seeds != num_seeds:
+        raise CheckpointError(f"checkpoint {directory} holds {meta.num_seeds} seed(s), but this "
+                              f"run needs {num_seeds}")
     manager = ocp.CheckpointManager(directory)
-    step = manager.latest_step() if step is None else step
+    try:
+        step = manager.latest_step()
+    finally:
+        manager.close()
     if step is None:
         raise CheckpointError(f"{directory} has metadata but no completed checkpoint step")
+    return directory, meta, step
+
+
+def load_policy(path: str | pathlib.Path, policy_template: dict,
+                expected: CheckpointMeta | None = None, step: int | None = None) -> dict:
+    """The saved `policy()` (PPO: `{"params", "obs_stats"}`; DQN: `{"params"}`) with a
+    leading seed axis, from the latest (or given) step under `path`. `policy_template`
+    is one seed's structure (the trainer's `policy_template()`); `expected`, when given,
+    is checked against the checkpoint's metadata before anything is read."""
+    directory, meta, latest = check_loadable(path, expected)
+    step = latest if step is None else step
+    manager = ocp.CheckpointManager(directory)
     seeded = jax.tree.map(lambda x: jax.ShapeDtypeStruct((meta.num_seeds, *x.shape), x.dtype),
                           policy_template)
     try:

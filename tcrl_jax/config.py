@@ -10,6 +10,7 @@ allowed, before anything is built or compiled.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from typing import Any, Sequence
 
@@ -363,8 +364,9 @@ class Config:
                               f"ppo.steps_per_collect={self.ppo.steps_per_collect}")
         try:
             domains = self.unauthorized_domains()
-        except (OSError, ValueError, KeyError) as error:
-            raise ConfigError(f"domains.unauthorized={self.domains.unauthorized}: {error}") from None
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+            raise ConfigError(f"domains.unauthorized={self.domains.unauthorized}: "
+                              f"{error}") from None
         if domains is not None and len(domains) != self.env.num_unauthorized_domains:
             raise ConfigError(f"domains.unauthorized lists {len(domains)} domains; "
                               f"env.num_unauthorized_domains={self.env.num_unauthorized_domains}")
@@ -433,12 +435,20 @@ class Config:
 
         raw = json.loads(pathlib.Path(self.domains.unauthorized).read_text())
         if isinstance(raw, dict):  # a randomization artifact: its first accepted domains
+            if not isinstance(raw.get("accepted"), list):
+                raise ValueError("expected a list of domains or a randomization artifact "
+                                 "(domains.json, with a list 'accepted'); this object has "
+                                 f"keys {sorted(raw)}")
             raw = raw["accepted"][: self.env.num_unauthorized_domains]
         found = [domains_lib.Domain.from_json(item.get("domain", item)) for item in raw]
-        for domain in found:
+        source = self.source_domain()
+        for index, domain in enumerate(found):
             if domain.robot != self.env.name:
                 raise ValueError(f"a domain of robot {domain.robot!r}, but env={self.env.name}")
             domain.validate()
+            if domains_lib.same_physics(domain, source):
+                raise ValueError(f"domain {index} equals the source domain; an unauthorized "
+                                 "domain must change at least one parameter")
         return found
 
     def checkpoint_meta(self, algo: str | None = None,
@@ -457,11 +467,9 @@ class Config:
 
     def _check_init_from(self) -> None:
         try:
-            directory = checkpoint.find_checkpoints(self.init_from)
-            found = checkpoint.read_meta(directory)
-            self.checkpoint_meta().check_compatible(found, f"init_from={self.init_from}")
+            directory, found, _ = checkpoint.check_loadable(self.init_from, self.checkpoint_meta())
         except checkpoint.CheckpointError as error:
-            raise ConfigError(str(error)) from None
+            raise ConfigError(f"init_from={self.init_from}: {error}") from None
         if not 0 <= self.init_from_seed < found.num_seeds:
             raise ConfigError(f"init_from_seed={self.init_from_seed}: {directory} holds seeds "
                               f"0..{found.num_seeds - 1}")
@@ -524,6 +532,9 @@ def allowed_keys(config: Config | None = None) -> list[str]:
     return keys
 
 
+TUPLE_EXAMPLES = {int: "64,64", str: "mass,friction", float: "0.5,1.5"}
+
+
 def _coerce(key: str, text: str, kind) -> Any:
     origin = typing.get_origin(kind)
     if kind is bool:
@@ -534,12 +545,21 @@ def _coerce(key: str, text: str, kind) -> Any:
         raise ConfigError(f"{key}={text!r}: expected true or false")
     if origin is tuple:
         item = typing.get_args(kind)[0]
-        return tuple(_coerce(key, part, item) for part in text.replace(" ", "").split(",") if part)
+        try:
+            return tuple(_coerce(key, part, item)
+                         for part in text.replace(" ", "").split(",") if part)
+        except ConfigError:
+            raise ConfigError(f"{key}={text!r}: expected {item.__name__} values separated by "
+                              f"commas, without brackets (e.g. {key}={TUPLE_EXAMPLES[item]})"
+                              ) from None
     if kind in (int, float, str):
         try:
-            return kind(text)
+            value = kind(text)
         except ValueError:
             raise ConfigError(f"{key}={text!r}: expected {kind.__name__}") from None
+        if kind is float and not math.isfinite(value):
+            raise ConfigError(f"{key}={text!r}: expected a finite number")
+        return value
     raise ConfigError(f"{key}: cannot set a field of type {kind}")
 
 
@@ -581,6 +601,11 @@ def parse_overrides(args: Sequence[str]) -> Config:
             raise ConfigError(f"bad argument {arg!r}: expected key=value; allowed keys: "
                               f"{allowed_keys()}")
         pairs.append((key.strip(), value.strip()))
+    for key, value in pairs:
+        if key in ("resume", "stage") and not value:
+            raise ConfigError(f"{key}= is empty: give {key}=" + (
+                "<run folder>" if key == "resume" else "<stage name> (with resume=), or leave "
+                "stage out to run every unfinished stage"))
     resumes = [value for key, value in pairs if key == "resume"]
     if resumes:
         launch = [(key, value) for key, value in pairs if key.startswith("distributed.")]
@@ -652,7 +677,11 @@ def load_run_config(run_dir: str, stage: str = "") -> Config:
         raise ConfigError(f"resume={run_dir}: no such run folder")
     if not path.exists():
         raise ConfigError(f"resume={run_dir}: {RUN_CONFIG} missing, not a run folder")
-    config = from_dict(json.loads(path.read_text()))
+    try:
+        config = from_dict(json.loads(path.read_text()))
+    except (ValueError, TypeError, AttributeError) as error:  # ConfigError is a ValueError
+        raise ConfigError(f"resume={run_dir}: {path} is not a configuration this version "
+                          f"can read ({type(error).__name__}: {error})") from None
     config.resume = str(run_dir)
     config.stage = stage
     return config.validate()

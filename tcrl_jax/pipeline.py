@@ -131,7 +131,7 @@ def unauthorized_domains(config: config_lib.Config, stage_dir: pathlib.Path) -> 
     reads back."""
     saved = stage_dir / UNAUTHORIZED_DOMAINS
     if saved.exists():
-        return [domains_lib.Domain.from_json(d) for d in json.loads(saved.read_text())]
+        return read_saved_domains(config, saved)
     found = config.unauthorized_domains()
     if found is None:
         found = randomization.accepted_domains(stage_dir.parent, config.env.name,
@@ -139,6 +139,38 @@ def unauthorized_domains(config: config_lib.Config, stage_dir: pathlib.Path) -> 
     stage_dir.mkdir(parents=True, exist_ok=True)
     write_json(saved, [d.to_json() for d in found])
     return found
+
+
+def read_saved_domains(config: config_lib.Config, path: pathlib.Path) -> list:
+    """The unauthorized domains a TCRL stage saved, checked against this run."""
+    try:
+        found = [domains_lib.Domain.from_json(d) for d in json.loads(path.read_text())]
+    except (ValueError, KeyError, TypeError, AttributeError) as error:
+        raise config_lib.ConfigError(f"{path} is not a list of domains: {error}") from None
+    robots = sorted({d.robot for d in found})
+    if robots != [config.env.name] or len(found) != config.env.num_unauthorized_domains:
+        raise config_lib.ConfigError(
+            f"{path} lists {len(found)} domain(s) of robot(s) {robots}; this run needs "
+            f"env.num_unauthorized_domains={config.env.num_unauthorized_domains} of "
+            f"env={config.env.name}")
+    return found
+
+
+def load_authorized_dataset(config: config_lib.Config, run_dir: pathlib.Path) -> np.ndarray:
+    """D_auth, the authorized stage's states, checked against this run's shape."""
+    path = run_dir / "authorized" / AUTHORIZED_DATASET
+    try:
+        with np.load(path) as stored:
+            states = stored["obs"]
+    except (OSError, KeyError, ValueError) as error:
+        raise config_lib.ConfigError(f"D_auth {path} cannot be read: {error}") from None
+    wanted = (config.authorized_dataset_size, config.checkpoint_meta("ppo").observation_size)
+    if states.shape != wanted or not np.isfinite(states).all():
+        raise config_lib.ConfigError(
+            f"D_auth {path} holds states of shape {states.shape}"
+            f"{'' if np.isfinite(states).all() else ' with non-finite values'}; this run needs "
+            f"{wanted} (authorized_dataset_size, the observation size), finite")
+    return states
 
 
 def tcrl_eval_env(config: config_lib.Config, source, unauthorized: list
@@ -186,7 +218,7 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
                    env.num_envs - n, config.authorized_dataset_size)
     pi_auth = jax.tree.map(lambda x: x[0], checkpoint.load_policy(
         run_dir / "authorized", trainer.policy_template(), config.checkpoint_meta("ppo", 1)))
-    states = np.load(run_dir / "authorized" / AUTHORIZED_DATASET)["obs"]
+    states = load_authorized_dataset(config, run_dir)
     authorized = authorized_data(trainer.actor, pi_auth, jax.numpy.asarray(states),
                                  trainer.normalize)
     keys, eval_key = loop.keys_for_seeds(config.seed + 4, config.seeds)
@@ -298,3 +330,54 @@ def select_stages(stages: list[tuple[str, callable]], wanted: str,
             f"{run_dir}: {', '.join(missing)} (run without stage= to run them, or "
             f"stage={missing[0]})")
     return [stages[names.index(wanted)]]
+
+
+def _check_source(config: config_lib.Config, run_dir: pathlib.Path) -> None:
+    checkpoint.check_loadable(run_dir / "source", config.checkpoint_meta("ppo"), config.seeds)
+    summary = json.loads((run_dir / "source" / loop.SUMMARY).read_text())
+    returns = summary["final_eval_return_deterministic"]["per_seed"]
+    if len(returns) != config.seeds:  # P_model, the screening's pool, has a return per seed
+        raise config_lib.ConfigError(f"{run_dir / 'source' / loop.SUMMARY} has {len(returns)} "
+                                     f"source return(s); seeds={config.seeds} needed")
+
+
+def _check_authorized(config: config_lib.Config, run_dir: pathlib.Path) -> None:
+    checkpoint.check_loadable(run_dir / "authorized", config.checkpoint_meta("ppo", 1), 1)
+    load_authorized_dataset(config, run_dir)
+
+
+def _check_randomization(config: config_lib.Config, run_dir: pathlib.Path) -> None:
+    randomization.accepted_domains(run_dir, config.env.name, config.env.num_unauthorized_domains)
+
+
+def _check_tcrl(config: config_lib.Config, run_dir: pathlib.Path) -> None:
+    checkpoint.check_loadable(run_dir / "tcrl", config.checkpoint_meta("tcrl"), config.seeds)
+
+
+# What a finished stage left that later stages read, and how to check it.
+FINISHED_OUTPUTS = {"source": _check_source, "authorized": _check_authorized,
+                    "randomization": _check_randomization, "tcrl": _check_tcrl}
+
+
+def check_resumed_inputs(config: config_lib.Config, run_dir: pathlib.Path,
+                         stages: list[tuple[str, callable]], selected: list[str]) -> None:
+    """Before a resumed run touches its folder: what its finished stages left for the
+    `selected` ones to read (checkpoints, D_auth, the screening's domains, the TCRL
+    stage's saved domains), checked against its configuration without compiling
+    anything, so that a foreign or damaged file is named by a ConfigError."""
+    if config.env.name == config_lib.MAZE:
+        return
+    names = [name for name, _ in stages]
+    last = max(names.index(name) for name in selected)
+    try:
+        for name in names[:last]:
+            if name in FINISHED_OUTPUTS and is_finished(run_dir, name):
+                FINISHED_OUTPUTS[name](config, run_dir)
+        saved = run_dir / "tcrl" / UNAUTHORIZED_DOMAINS
+        if "tcrl" in selected and saved.exists():
+            read_saved_domains(config, saved)
+    except config_lib.ConfigError:
+        raise
+    except (randomization.ScreeningError, OSError, KeyError, TypeError, ValueError) as error:
+        # CheckpointError is a ValueError; KeyError and TypeError: a summary of another form
+        raise config_lib.ConfigError(f"resume={run_dir}: {error}") from None

@@ -78,11 +78,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(config_lib.format_config(config))
     if config.dry_run:
         return 0
-    from tcrl_jax import pipeline  # heavy imports only once the config is valid
+    # Heavy imports only once the config is valid.
+    from tcrl_jax import checkpoint, pipeline, randomization
 
     try:  # before the run folder is touched
-        stages = pipeline.select_stages(pipeline.stages_of(config), config.stage,
-                                        pathlib.Path(config.resume))
+        every_stage = pipeline.stages_of(config)
+        stages = pipeline.select_stages(every_stage, config.stage, pathlib.Path(config.resume))
+        if config.resume:
+            pipeline.check_resumed_inputs(config, pathlib.Path(config.resume), every_stage,
+                                          [name for name, _ in stages])
     except config_lib.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -98,6 +102,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except stopping.Stopped as stop:
         print(f"# {stop}; resume with: python -m tcrl_jax.train resume={run_dir}")
         return 128 + stop.signum  # the shell's status for a signal's termination
+    except (config_lib.ConfigError, checkpoint.CheckpointError,
+            randomization.ScreeningError) as error:  # an input a stage found unfit
+        print(f"error: {error}", file=sys.stderr)
+        print(f"# the run folder keeps every finished stage: {run_dir}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -1,5 +1,7 @@
 """key=value parsing onto the typed config, presets, and refusal of bad input."""
 
+import dataclasses
+import json
 import subprocess
 import sys
 
@@ -46,7 +48,18 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
     (["seed=one"], "seed='one': expected int"),
     (["ppo.minibatch_size=100"], "minibatch_size=100 must divide"),
     (["ppo.steps_per_collect=100"], "multiple of the number of environments"),
-    (["ppo.hidden=64,x"], "ppo.hidden='x': expected int"),
+    (["ppo.hidden=64,x"], "ppo.hidden='64,x': expected int values separated by commas"),
+    (["ppo.hidden=(64,64)"], "without brackets \\(e.g. ppo.hidden=64,64\\)"),
+    (["ppo.hidden="], "ppo.hidden=\\(empty\\): expected one or more layer widths >= 1"),
+    (["ppo.hidden=0,64"], "ppo.hidden=0,64: expected one or more layer widths >= 1"),
+    (["tcrl.lam=nan"], "tcrl.lam='nan': expected a finite number"),
+    (["tcrl.alpha=inf"], "tcrl.alpha='inf': expected a finite number"),
+    (["ppo.learning_rate=-inf"], "ppo.learning_rate='-inf': expected a finite number"),
+    (["domains.randomize="], "randomize=\\(empty\\) varies nothing"),
+    (["domains.randomize=mass,damping", "domains.mass_scale=1", "domains.damping_scale=1"],
+     "randomize=mass,damping varies nothing"),
+    (["stage="], "stage= is empty: give stage=<stage name>"),
+    (["resume="], "resume= is empty: give resume=<run folder>"),
     (["seed"], "expected key=value"),
     (["env.num_source_envs=0"], "num_source_envs=0 must be >= 1"),
     (["domains.damping_scale=0.9"], "damping_scale=0.9 must be >= 1"),
@@ -78,6 +91,34 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
 def test_bad_input_is_refused_naming_what_is_allowed(args, message):
     with pytest.raises(config_lib.ConfigError, match=message):
         config_lib.parse_overrides(args)
+
+
+def test_bad_files_named_by_the_configuration_are_refused(tmp_path):
+    source_equal = tmp_path / "source_equal.json"
+    source_equal.write_text('[{"robot": "hopper", "mass": {"torso": 2.0}}, {"robot": "hopper"}]')
+    artifact = tmp_path / "artifact.json"
+    artifact.write_text('{"robot": "hopper", "rejected": []}')
+    tcrl = ["env=hopper", "env.num_unauthorized_domains=2", "env.envs_per_domain=16"]
+    with pytest.raises(config_lib.ConfigError, match="domain 1 equals the source domain"):
+        config_lib.parse_overrides([*tcrl, f"domains.unauthorized={source_equal}"])
+    with pytest.raises(config_lib.ConfigError, match="keys \\['rejected', 'robot'\\]"):
+        config_lib.parse_overrides([*tcrl, f"domains.unauthorized={artifact}"])
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / config_lib.RUN_CONFIG).write_text('{"seeds": 2, "env": {"colour": 1}')
+    with pytest.raises(config_lib.ConfigError, match="not a configuration this version can read"):
+        config_lib.parse_overrides([f"resume={run}"])
+    (run / config_lib.RUN_CONFIG).write_text('{"env": {"colour": 1}}')
+    with pytest.raises(config_lib.ConfigError, match="unknown key 'colour'"):
+        config_lib.parse_overrides([f"resume={run}"])
+    # A checkpoints folder whose first save never completed (its metadata comes first):
+    # refused before the run starts.
+    unfinished = tmp_path / "unfinished" / "checkpoints"
+    unfinished.mkdir(parents=True)
+    meta = dataclasses.asdict(config_lib.Config().checkpoint_meta("ppo"))
+    (unfinished / "meta.json").write_text(json.dumps({**meta, "shapes": {}}))
+    with pytest.raises(config_lib.ConfigError, match="init_from=.*no completed checkpoint step"):
+        config_lib.parse_overrides(["env=hopper", "algo=ppo", f"init_from={unfinished}"])
 
 
 def test_cli_prints_the_resolved_config_and_rejects_bad_keys(capsys, tmp_path):

@@ -7,6 +7,7 @@ On smoke_run.ROBOT, inverted_double_pendulum (smoke_run.py says why)."""
 import csv
 import json
 import pathlib
+import re
 import shutil
 
 import jax
@@ -261,6 +262,47 @@ def test_a_stage_asked_for_before_the_ones_it_needs_is_refused(finished_run, tmp
     assert "allowed: ['source', 'authorized', 'tcrl', 'transfer', 'report']" in \
         capsys.readouterr().err
     assert (copy / "provenance.json").read_text() == before  # the run folder is untouched
+
+
+def damage_dataset(run: pathlib.Path, rows: int, width: int) -> None:
+    np.savez(run / "authorized" / "dataset.npz", obs=np.zeros((rows, width), np.float32))
+
+
+def foreign_checkpoint(run: pathlib.Path) -> None:
+    meta = run / "source" / "checkpoints" / "meta.json"
+    meta.write_text(meta.read_text().replace(f'"{ROBOT}"', '"walker2d"'))
+
+
+def foreign_domains(run: pathlib.Path) -> None:
+    (run / "tcrl" / "unauthorized_domains.json").write_text(
+        json.dumps([domains.Domain.parse("walker2d", "mass.torso=1.3").to_json()]))
+
+
+def fewer_source_returns(run: pathlib.Path) -> None:
+    summary = json.loads((run / "source" / "summary.json").read_text())
+    summary["final_eval_return_deterministic"]["per_seed"] = []
+    (run / "source" / "summary.json").write_text(json.dumps(summary))
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda run: damage_dataset(run, 0, 8), "D_auth .* shape \\(0, 8\\); this run needs "
+     "\\(128, 8\\)"),
+    (lambda run: damage_dataset(run, 128, 3), "shape \\(128, 3\\)"),
+    (lambda run: (run / "authorized" / "dataset.npz").unlink(), "D_auth .* cannot be read"),
+    (foreign_checkpoint, "robot='walker2d', but this run needs robot='inverted_double_pendulum'"),
+    (foreign_domains, "robot\\(s\\) \\['walker2d'\\]; this run needs"),
+    (fewer_source_returns, "has 0 source return\\(s\\); seeds=2 needed"),
+])
+def test_a_foreign_or_damaged_input_is_refused_before_the_run_folder_is_touched(
+        finished_run, tmp_path, capsys, damage, message):
+    copy = tmp_path / "copy"
+    shutil.copytree(finished_run, copy)
+    (copy / "tcrl" / "summary.json").unlink()  # the stage that reads them is to run
+    damage(copy)
+    before = {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    assert train.main([f"resume={copy}", "stage=tcrl"]) == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()} == before
 
 
 def test_table1_ratios_by_hand():

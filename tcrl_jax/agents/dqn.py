@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from tcrl_jax.agents.networks import FeatureNet, _dense
+from tcrl_jax.agents.networks import FeatureNet, _dense, check_hidden
 from tcrl_jax.agents.ppo import episode_metrics
 from tcrl_jax.agents.trainer import Trainer
 
@@ -53,6 +53,7 @@ class DQNConfig:
         for key in ("epsilon_start", "epsilon_end", "epsilon_fraction"):
             if not 0 <= getattr(self, key) <= 1:
                 raise ValueError(f"dqn.{key}={getattr(self, key)} must be in [0, 1]")
+        check_hidden("dqn.hidden", self.hidden)
 
 
 class QNetwork(nn.Module):

@@ -16,6 +16,13 @@ import jax
 import jax.numpy as jnp
 
 
+def check_hidden(key: str, hidden: Sequence[int]) -> None:
+    """Hidden layer widths, as `key` gives them: at least one layer of at least one unit."""
+    if not hidden or min(hidden) < 1:
+        raise ValueError(f"{key}={','.join(map(str, hidden)) or '(empty)'}: expected one or "
+                         "more layer widths >= 1, such as 64,64")
+
+
 def _dense(features: int, gain: float) -> nn.Dense:
     return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain),
                     bias_init=nn.initializers.zeros)

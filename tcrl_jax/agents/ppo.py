@@ -57,6 +57,7 @@ class PPOConfig:
                 raise ValueError(f"ppo.{key}={getattr(self, key)} must be in [0, 1]")
         if self.learning_rate <= 0 or self.clip_eps <= 0 or self.max_grad_norm <= 0:
             raise ValueError("ppo.learning_rate, ppo.clip_eps and ppo.max_grad_norm must be > 0")
+        networks.check_hidden("ppo.hidden", self.hidden)
 
     @property
     def num_collects(self) -> int:

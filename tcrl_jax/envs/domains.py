@@ -192,6 +192,12 @@ class Randomization:
                 raise ValueError(f"{kind}_scale={c} must be >= 1 (scales are drawn in [1/c, c])")
         if not (math.isfinite(self.size_delta) and self.size_delta >= 0):
             raise ValueError(f"size_delta={self.size_delta} must be >= 0")
+        varied = [k for k in self.kinds
+                  if (self.size_delta > 0 if k == "size" else getattr(self, f"{k}_scale") > 1)]
+        if not varied:  # every candidate would be the source domain
+            raise ValueError(f"randomize={','.join(self.kinds) or '(empty)'} varies nothing: "
+                             f"name at least one of {list(KINDS)} whose range is not a point "
+                             "(its *_scale > 1, or size_delta > 0)")
         if "size" in self.kinds:
             radii = to_params(source).size
             sized = registry.get_robot(source.robot).sized_geoms
