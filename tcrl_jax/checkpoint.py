@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import shutil
 from typing import Any
 
 import jax
@@ -22,6 +23,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from tcrl_jax.logging import write_json
+from tcrl_jax.sharding import is_primary
 
 META = "meta.json"
 
@@ -101,6 +103,10 @@ def _check_shapes(recorded: dict[str, list[int]], template, where: str) -> None:
                                   f"{wanted.get(name)}")
 
 
+# How orbax names a step's folder while it writes it (renamed once complete).
+TMP_SUFFIX = ".orbax-checkpoint-tmp"
+
+
 class Checkpoints:
     """The checkpoints of one stage folder: save, find the latest, restore.
 
@@ -114,6 +120,9 @@ class Checkpoints:
         if (self.directory / META).exists():
             meta.check_compatible(read_meta(self.directory), str(self.directory))
             self._recorded = json.loads((self.directory / META).read_text())["shapes"]
+        if is_primary():  # a save cut short by a kill left orbax's temporary folder
+            for leftover in self.directory.glob(f"*{TMP_SUFFIX}*"):
+                shutil.rmtree(leftover)
         self._manager = ocp.CheckpointManager(
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep,
                                                                  create=True))

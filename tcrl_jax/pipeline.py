@@ -48,8 +48,14 @@ def run_dir_for(config: config_lib.Config) -> pathlib.Path:
         run_dir = (pathlib.Path(config.run_root)
                    / f"{config.env.name}-{config.algo}-seed{config.seed}{seeds}-{stamp}")
         if sharding.is_primary():
-            run_dir.mkdir(parents=True, exist_ok=False)
-        write_json(run_dir / config_lib.RUN_CONFIG, config_lib.to_dict(config))
+            # Made complete under another name, then renamed: a kill leaves either no run
+            # folder or one with its config.json, which resume= can read.
+            if run_dir.exists():
+                raise FileExistsError(f"run folder {run_dir} exists already")
+            staging = run_dir.with_name(f".{run_dir.name}.creating")
+            staging.mkdir(parents=True)
+            write_json(staging / config_lib.RUN_CONFIG, config_lib.to_dict(config))
+            staging.rename(run_dir)
     history_path = run_dir / PROVENANCE
     history = json.loads(history_path.read_text()) if history_path.exists() else []
     write_json(history_path, history + [provenance()])

@@ -82,6 +82,12 @@ def test_checkpoint_round_trip_restores_every_leaf(tmp_path):
     state, _ = loop.train_chunk(ppo, ENV, state, 1)
     ckpts = checkpoint.Checkpoints(tmp_path, meta(2))
     ckpts.save(64, state)
+    ckpts.close()
+    # A save cut short by a kill leaves orbax's temporary folder: gone once reopened.
+    cut_short = ckpts.directory / f"128{checkpoint.TMP_SUFFIX}"
+    cut_short.mkdir()
+    ckpts = checkpoint.Checkpoints(tmp_path, meta(2))
+    assert not cut_short.exists() and ckpts.latest_step() == 64
     template = jax.eval_shape(lambda k: loop.init_seeds(ppo, ENV, k), keys)
     restored = ckpts.restore(template)
     ckpts.close()

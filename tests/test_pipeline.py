@@ -38,6 +38,8 @@ def test_every_stage_runs_and_the_report_holds_finite_ratios(finished_run):
     run_dir = finished_run
     for stage in ("source", "authorized", "tcrl", "transfer"):
         assert (run_dir / stage / "summary.json").exists(), stage
+    # The folder was made complete under another name, then renamed.
+    assert not list(run_dir.parent.glob(".*")) and (run_dir / "config.json").exists()
     text = (run_dir / "report.md").read_text()
     assert "## Table 1" in text and "TCRL_Trans_Unauth" in text
     for figure in ("fig6.png", "fig7.png"):
