@@ -171,10 +171,11 @@ def load_authorized_dataset(config: config_lib.Config, run_dir: pathlib.Path) ->
     except (OSError, KeyError, ValueError) as error:
         raise config_lib.ConfigError(f"D_auth {path} cannot be read: {error}") from None
     wanted = (config.authorized_dataset_size, config.checkpoint_meta("ppo").observation_size)
-    if states.shape != wanted or not np.isfinite(states).all():
+    finite = bool(np.isfinite(states).all())
+    if states.shape != wanted or not finite:
         raise config_lib.ConfigError(
             f"D_auth {path} holds states of shape {states.shape}"
-            f"{'' if np.isfinite(states).all() else ' with non-finite values'}; this run needs "
+            f"{'' if finite else ' with non-finite values'}; this run needs "
             f"{wanted} (authorized_dataset_size, the observation size), finite")
     return states
 
