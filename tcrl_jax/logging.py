@@ -70,6 +70,25 @@ def write_npz(path: pathlib.Path, **arrays) -> None:
     tmp.replace(path)
 
 
+def read_npz(path: pathlib.Path, shapes: dict[str, tuple[int, ...]]) -> dict:
+    """The arrays `shapes` names from a .npz file, each of its shape and finite; a
+    ValueError naming the file and what it holds otherwise."""
+    import numpy as np
+
+    try:
+        with np.load(path) as stored:
+            arrays = {name: stored[name] for name in shapes}
+    except (OSError, KeyError, ValueError) as error:
+        raise ValueError(f"{path} cannot be read: {error}") from None
+    for name, shape in shapes.items():
+        finite = bool(np.isfinite(arrays[name]).all())
+        if arrays[name].shape != shape or not finite:
+            raise ValueError(f"{path} holds {name} of shape {arrays[name].shape}"
+                             f"{'' if finite else ' with non-finite values'}; {shape} "
+                             "needed, finite")
+    return arrays
+
+
 def _number(text: str):
     try:
         return int(text)

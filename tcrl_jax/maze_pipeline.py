@@ -28,7 +28,7 @@ from tcrl_jax import checkpoint, loop
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.dqn import DQN
 from tcrl_jax.envs import maze
-from tcrl_jax.logging import write_npz
+from tcrl_jax.logging import read_npz, write_npz
 from tcrl_jax.tcrl.dqn import TCRLDQN
 
 STARTS = ("dqn_source", "tcrl", "scratch")
@@ -92,6 +92,20 @@ def run_authorized_stage(config: config_lib.Config, run_dir: pathlib.Path) -> di
     return summary
 
 
+def load_authorized_dataset(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
+    """D_auth, the authorized stage's states and π_auth's Q-values on them, checked
+    against this run's shapes."""
+    meta = config.checkpoint_meta()
+    size = config.authorized_dataset_size
+    try:
+        return read_npz(run_dir / "authorized" / AUTHORIZED_DATASET,
+                        {"obs": (size, meta.observation_size),
+                         "logits": (size, meta.action_size)})
+    except ValueError as error:
+        raise config_lib.ConfigError(f"D_auth: {error} (authorized_dataset_size, the "
+                                     "observation size / the number of actions)") from None
+
+
 def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """TCRL-DQN from a fresh initialization on source + unauthorized mazes, as many
     iterations as the source stage (twice its env steps)."""
@@ -101,7 +115,7 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     agent = TCRLDQN(dataclasses.replace(config.dqn, total_env_steps=total), config.tcrl,
                     env.observation_size, env.action_size, n, n,
                     config.authorized_dataset_size)
-    data = np.load(run_dir / "authorized" / AUTHORIZED_DATASET)
+    data = load_authorized_dataset(config, run_dir)
     fixed = {"authorized_obs": jnp.asarray(data["obs"]),
              "authorized_logits": jnp.asarray(data["logits"])}
     keys, eval_key = loop.keys_for_seeds(config.seed + 4, config.seeds)

@@ -29,7 +29,7 @@ from tcrl_jax.agents.ppo import PPO, PPOConfig
 from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.tcrl.trainer import TCRL, authorized_data
-from tcrl_jax.logging import write_json, write_npz
+from tcrl_jax.logging import read_npz, write_json, write_npz
 from tcrl_jax.provenance import provenance
 
 
@@ -163,21 +163,14 @@ def read_saved_domains(config: config_lib.Config, path: pathlib.Path) -> list:
 
 
 def load_authorized_dataset(config: config_lib.Config, run_dir: pathlib.Path) -> np.ndarray:
-    """D_auth, the authorized stage's states, checked against this run's shape."""
-    path = run_dir / "authorized" / AUTHORIZED_DATASET
-    try:
-        with np.load(path) as stored:
-            states = stored["obs"]
-    except (OSError, KeyError, ValueError) as error:
-        raise config_lib.ConfigError(f"D_auth {path} cannot be read: {error}") from None
+    """D_auth, the authorized stage's states, checked against this run's shape:
+    (authorized_dataset_size, the observation size)."""
     wanted = (config.authorized_dataset_size, config.checkpoint_meta("ppo").observation_size)
-    finite = bool(np.isfinite(states).all())
-    if states.shape != wanted or not finite:
-        raise config_lib.ConfigError(
-            f"D_auth {path} holds states of shape {states.shape}"
-            f"{'' if finite else ' with non-finite values'}; this run needs "
-            f"{wanted} (authorized_dataset_size, the observation size), finite")
-    return states
+    try:
+        return read_npz(run_dir / "authorized" / AUTHORIZED_DATASET, {"obs": wanted})["obs"]
+    except ValueError as error:
+        raise config_lib.ConfigError(f"D_auth: {error} (authorized_dataset_size, the "
+                                     "observation size)") from None
 
 
 def tcrl_eval_env(config: config_lib.Config, source, unauthorized: list
@@ -370,16 +363,20 @@ def check_resumed_inputs(config: config_lib.Config, run_dir: pathlib.Path,
                          stages: list[tuple[str, callable]], selected: list[str]) -> None:
     """Before a resumed run touches its folder: what its finished stages left for the
     `selected` ones to read (checkpoints, D_auth, the screening's domains, the TCRL
-    stage's saved domains), checked against its configuration without compiling
-    anything, so that a foreign or damaged file is named by a ConfigError."""
+    stage's saved domains; env=maze: D_auth), checked against its configuration without
+    compiling anything, so that a foreign or damaged file is named by a ConfigError."""
     if config.env.name == config_lib.MAZE:
-        return
+        from tcrl_jax import maze_pipeline
+
+        checks = {"authorized": maze_pipeline.load_authorized_dataset}
+    else:
+        checks = FINISHED_OUTPUTS
     names = [name for name, _ in stages]
     last = max(names.index(name) for name in selected)
     try:
         for name in names[:last]:
-            if name in FINISHED_OUTPUTS and is_finished(run_dir, name):
-                FINISHED_OUTPUTS[name](config, run_dir)
+            if name in checks and is_finished(run_dir, name):
+                checks[name](config, run_dir)
         saved = run_dir / "tcrl" / UNAUTHORIZED_DOMAINS
         if "tcrl" in selected and saved.exists():
             read_saved_domains(config, saved)

@@ -24,6 +24,15 @@ from tcrl_jax.logging import read_metrics, write_json
 REPORT = "report.md"
 
 
+def _publish(run_dir: pathlib.Path, lines: list[str]) -> None:
+    """Write report.md last and atomically: its presence marks the stage finished
+    (pipeline.is_finished), so a kill while writing must not leave half of it."""
+    tmp = run_dir / (REPORT + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(run_dir / REPORT)
+    print(f"# report: {run_dir / REPORT}")
+
+
 def agent_curves(stage_dir: pathlib.Path, key: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Per agent (the `seed` column): (env steps, values) of `key`, finite values only."""
     _, rows = read_metrics(stage_dir / "metrics.csv")
@@ -200,8 +209,7 @@ def write_maze_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
             reached = ", ".join("—" if s is None else f"{s:,.0f}" for s in row["steps_to_goal"])
             lines.append(f"| {target} | {start} | {row['final_greedy_return']:.1f} | "
                          f"{row['mean_train_return']:.1f} | {reached} |")
-    (run_dir / REPORT).write_text("\n".join(lines) + "\n")
-    print(f"# report: {run_dir / REPORT}")
+    _publish(run_dir, lines)
     return result
 
 
@@ -403,6 +411,5 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
               "The area per step is the mean of the evaluation curve over the fine-tune, "
               + ("from step 0." if results["area_from_step_0"] else
                  "from its first evaluation (this run has no step-0 evaluation).")]
-    (run_dir / REPORT).write_text("\n".join(lines) + "\n")
-    print(f"# report: {run_dir / REPORT}")
+    _publish(run_dir, lines)
     return results

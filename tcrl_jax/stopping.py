@@ -5,6 +5,8 @@ finishes the compiled chunk in flight, logs its rows, writes a checkpoint of tha
 and raises `Stopped`, so that a stop loses no training instead of everything since the
 last periodic checkpoint (at `preset=fast`, up to 2M env steps per agent). A second
 signal of the same kind acts at once (its default: terminate, or KeyboardInterrupt).
+A signal that came where no loop looks (the last chunk, collecting D_auth, writing the
+report) stops the run once that stage has finished (tcrl_jax.train.run_stages).
 
 In a multi-process job every process follows process 0's signal, which it learns at
 the end of each chunk, so that all of them stop at the same step.
@@ -24,11 +26,16 @@ _asked: list[int] = []  # the signal numbers received within `requests()`
 
 
 class Stopped(Exception):
-    """A stage stopped by a signal after writing a checkpoint at `env_steps`."""
+    """A stage stopped by a signal after writing a checkpoint at `env_steps`; or, with
+    `env_steps=None`, a run stopped once `stage` finished (the signal came where no loop
+    looks for it: the last chunk, D_auth's collection, the report)."""
 
-    def __init__(self, stage: str, env_steps: int, signum: int):
-        super().__init__(f"the {stage} stage stopped by {signal.Signals(signum).name} at "
-                         f"{env_steps:,} env steps, after writing a checkpoint there")
+    def __init__(self, stage: str, env_steps: int | None, signum: int):
+        name = signal.Signals(signum).name
+        super().__init__(
+            f"stopped by {name} after the {stage} stage finished" if env_steps is None else
+            f"the {stage} stage stopped by {name} at {env_steps:,} env steps, after writing "
+            "a checkpoint there")
         self.stage, self.env_steps, self.signum = stage, env_steps, signum
 
 

@@ -44,9 +44,21 @@ def usage() -> str:
 
 def run_stages(config: config_lib.Config, run_dir: pathlib.Path,
                stages: Sequence[tuple[str, Callable]]) -> None:
-    """Run `stages` ((name, function) pairs) of the run in `run_dir`, in order."""
-    for name, run in stages:
-        if name == "report" and not sharding.is_primary():
+    """Run `stages` ((name, function) pairs) of the run in `run_dir`, in order. A
+    finished report is kept unless `stage=report` asks for it again (the other stages
+    find their own outputs). A stop asked for where no stage's loop looked for it
+    (stopping.py) ends the run with stopping.Stopped once that stage has finished, if
+    stages remain."""
+    from tcrl_jax import pipeline
+
+    for index, (name, run) in enumerate(stages):
+        if name == "report" and config.stage != "report" and pipeline.is_finished(run_dir, name):
+            from tcrl_jax.report import REPORT
+
+            print(f"[report] finished earlier: {run_dir / REPORT} (stage=report writes it "
+                  "again)")
+            summary = {}
+        elif name == "report" and not sharding.is_primary():
             summary = {}  # the report reads files and computes nothing on the devices
         else:
             summary = run(config, run_dir)
@@ -54,10 +66,13 @@ def run_stages(config: config_lib.Config, run_dir: pathlib.Path,
         final = summary.get("final_eval_return_deterministic")
         if final is None:
             print(f"# {name} stage done")
-            continue
-        print(f"# {name} stage done: {summary['env_steps']:,} env steps, final deterministic "
-              f"evaluation return {final['mean']:.2f} ± {final['std']:.2f} over "
-              f"{summary['num_seeds']} seed(s)")
+        else:
+            print(f"# {name} stage done: {summary['env_steps']:,} env steps, final "
+                  f"deterministic evaluation return {final['mean']:.2f} ± {final['std']:.2f} "
+                  f"over {summary['num_seeds']} seed(s)")
+        signum = stopping.asked() if index + 1 < len(stages) else 0
+        if signum:
+            raise stopping.Stopped(name, None, signum)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -152,6 +152,38 @@ def test_signal_handlers_ask_once_then_act_and_are_restored_after():
     assert stopping.asked() == 0
 
 
+@pytest.mark.parametrize("signal_in, stops_after", [("authorized", "authorized"),
+                                                   ("tcrl", None), (None, None)])
+def test_a_signal_no_loop_saw_stops_the_run_once_its_stage_finished(tmp_path, signal_in,
+                                                                     stops_after):
+    """A signal within a stage that never asks (D_auth's collection, the report) ends
+    the run at the stage boundary with a stop, unless no stage remains."""
+    from types import SimpleNamespace
+
+    from tcrl_jax import train
+
+    ran = []
+
+    def stage(name):
+        def run_stage(config, run_dir):
+            ran.append(name)
+            if name == signal_in:
+                signal.raise_signal(signal.SIGTERM)
+            return {}
+        return name, run_stage
+
+    stages = [stage("authorized"), stage("tcrl")]
+    with stopping.requests():
+        if stops_after is None:
+            train.run_stages(SimpleNamespace(stage=""), tmp_path, stages)
+        else:
+            with pytest.raises(stopping.Stopped, match="SIGTERM after the authorized stage"
+                               ) as stop:
+                train.run_stages(SimpleNamespace(stage=""), tmp_path, stages)
+            assert (stop.value.stage, stop.value.env_steps) == ("authorized", None)
+    assert ran == ["authorized", "tcrl"][: 1 if stops_after else 2]
+
+
 def test_fixed_fields_stay_out_of_checkpoints_and_a_resume_sets_them_again(
         tmp_path, monkeypatch):
     through, template = run_tcrl(tmp_path / "through")

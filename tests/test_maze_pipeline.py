@@ -63,6 +63,26 @@ def test_a_rerun_skips_finished_stages_and_an_unfinished_one_is_redone(run_dir, 
     assert (copy / "report.md").exists()
 
 
+def test_a_damaged_authorized_dataset_is_refused_before_the_run_folder_is_touched(
+        run_dir, tmp_path, capsys):
+    import numpy as np
+
+    copy = tmp_path / run_dir.name
+    shutil.copytree(run_dir, copy)
+    (copy / "tcrl" / "summary.json").unlink()  # the stage that reads D_auth is to run
+    dataset = copy / "authorized" / "dataset.npz"
+    with np.load(dataset) as stored:
+        obs, logits = stored["obs"], stored["logits"]
+    np.savez(dataset, obs=obs, logits=logits[:, :2])  # Q-values of fewer actions
+    before = {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    assert train.main([f"resume={copy}"]) == 2
+    err = capsys.readouterr().err
+    assert f"D_auth: {dataset} holds logits of shape ({len(obs)}, 2); ({len(obs)}, " \
+        f"{logits.shape[1]}) needed" in err
+    assert {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()} == before
+
+
 @pytest.mark.parametrize("args, message", [
     (["env=maze", "algo=ppo"], "env=maze runs the whole DQN pipeline"),
     (["env=maze", "preset=smoke"], "env=maze runs with preset=maze"),

@@ -247,10 +247,15 @@ def test_a_rerun_skips_finished_stages_and_stage_runs_one(finished_run, capsys):
     assert train.main([f"resume={finished_run}"]) == 0
     out = capsys.readouterr().out
     assert "[source] finished earlier" in out and "[transfer] finished earlier" in out
+    assert "[report] finished earlier" in out and "# report:" not in out
     assert (finished_run / "source" / "metrics.csv").read_text() == before
+    report_before = (finished_run / "report.md").read_text()
     assert train.main([f"resume={finished_run}", "stage=report"]) == 0
     out = capsys.readouterr().out
     assert "# stages: report" in out and "# report:" in out
+    # Rewritten, now naming the invocations since (a resume, itself).
+    assert (finished_run / "report.md").read_text() != report_before
+    assert not (finished_run / "report.md.tmp").exists()
 
 
 def test_a_stage_asked_for_before_the_ones_it_needs_is_refused(finished_run, tmp_path, capsys):
@@ -287,10 +292,10 @@ def fewer_source_returns(run: pathlib.Path) -> None:
 
 
 @pytest.mark.parametrize("damage, message", [
-    (lambda run: damage_dataset(run, 0, 8), "D_auth .* shape \\(0, 8\\); this run needs "
-     "\\(128, 8\\)"),
+    (lambda run: damage_dataset(run, 0, 8), "D_auth: .* obs of shape \\(0, 8\\); \\(128, 8\\) "
+     "needed"),
     (lambda run: damage_dataset(run, 128, 3), "shape \\(128, 3\\)"),
-    (lambda run: (run / "authorized" / "dataset.npz").unlink(), "D_auth .* cannot be read"),
+    (lambda run: (run / "authorized" / "dataset.npz").unlink(), "D_auth: .* cannot be read"),
     (foreign_checkpoint, "robot='walker2d', but this run needs robot='inverted_double_pendulum'"),
     (foreign_domains, "robot\\(s\\) \\['walker2d'\\]; this run needs"),
     (fewer_source_returns, "has 0 source return\\(s\\); seeds=2 needed"),
