@@ -441,11 +441,9 @@ class Config:
                                  f"keys {sorted(raw)}")
             raw = raw["accepted"][: self.env.num_unauthorized_domains]
         found = [domains_lib.Domain.from_json(item.get("domain", item)) for item in raw]
+        domains_lib.check_robot(found, self.env.name)
         source = self.source_domain()
         for index, domain in enumerate(found):
-            if domain.robot != self.env.name:
-                raise ValueError(f"a domain of robot {domain.robot!r}, but env={self.env.name}")
-            domain.validate()
             if domains_lib.same_physics(domain, source):
                 raise ValueError(f"domain {index} equals the source domain; an unauthorized "
                                  "domain must change at least one parameter")

@@ -153,12 +153,14 @@ def read_saved_domains(config: config_lib.Config, path: pathlib.Path) -> list:
         found = [domains_lib.Domain.from_json(d) for d in json.loads(path.read_text())]
     except (ValueError, KeyError, TypeError, AttributeError) as error:
         raise config_lib.ConfigError(f"{path} is not a list of domains: {error}") from None
-    robots = sorted({d.robot for d in found})
-    if robots != [config.env.name] or len(found) != config.env.num_unauthorized_domains:
+    try:
+        domains_lib.check_robot(found, config.env.name)
+    except ValueError as error:
+        raise config_lib.ConfigError(f"{path}: {error}") from None
+    if len(found) != config.env.num_unauthorized_domains:
         raise config_lib.ConfigError(
-            f"{path} lists {len(found)} domain(s) of robot(s) {robots}; this run needs "
-            f"env.num_unauthorized_domains={config.env.num_unauthorized_domains} of "
-            f"env={config.env.name}")
+            f"{path} lists {len(found)} domain(s); this run needs "
+            f"env.num_unauthorized_domains={config.env.num_unauthorized_domains}")
     return found
 
 

@@ -202,8 +202,7 @@ def accepted_domains(run_dir: pathlib.Path, robot: str, count: int) -> list[doma
     found = [domains_lib.Domain.from_json(item["domain"]) for item in raw["accepted"][:count]]
     if len(found) < count:
         raise ScreeningError(f"{path} has {len(found)} accepted domains; {count} needed")
-    for domain in found:
-        domain.validate()
+    domains_lib.check_robot(found, robot)
     return found
 
 

@@ -297,7 +297,7 @@ def fewer_source_returns(run: pathlib.Path) -> None:
     (lambda run: damage_dataset(run, 128, 3), "shape \\(128, 3\\)"),
     (lambda run: (run / "authorized" / "dataset.npz").unlink(), "D_auth: .* cannot be read"),
     (foreign_checkpoint, "robot='walker2d', but this run needs robot='inverted_double_pendulum'"),
-    (foreign_domains, "robot\\(s\\) \\['walker2d'\\]; this run needs"),
+    (foreign_domains, f"domain 0 is of robot 'walker2d', but env={ROBOT}"),
     (fewer_source_returns, "has 0 source return\\(s\\); seeds=2 needed"),
 ])
 def test_a_foreign_or_damaged_input_is_refused_before_the_run_folder_is_touched(

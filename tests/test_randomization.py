@@ -101,7 +101,7 @@ def test_the_artifact_records_every_candidate_and_round_trips(screened, tmp_path
         randomization.accepted_domains(tmp_path, "walker2d", 1)
     with pytest.raises(randomization.ScreeningError, match="1 accepted domains; 3 needed"):
         randomization.accepted_domains(tmp_path, ROBOT, 3)
-    with pytest.raises(config_lib.ConfigError, match=f"a domain of robot '{ROBOT}'"):
+    with pytest.raises(config_lib.ConfigError, match=f"domain 0 is of robot '{ROBOT}', but env=walker2d"):
         tiny_config(**{"env": "walker2d", "domains.unauthorized": str(path)})
 
 

@@ -90,6 +90,14 @@ class Domain:
                                      f"finite {'radius' if kind == 'size' else 'scale'}")
 
 
+def check_robot(found: Sequence[Domain], robot: str) -> None:
+    """A ValueError naming the first of `found` that is a domain of another robot than
+    `robot` (a list read from a file: Domain.from_json has validated each)."""
+    for index, domain in enumerate(found):
+        if domain.robot != robot:
+            raise ValueError(f"domain {index} is of robot {domain.robot!r}, but env={robot}")
+
+
 @struct.dataclass
 class DomainParams:
     """A domain (or a batch of them, leading axis) as arrays in model order."""
