@@ -16,13 +16,18 @@ import time
 from tcrl_jax.sharding import is_primary
 
 
-def write_json(path: pathlib.Path, payload) -> None:
-    """Write JSON atomically: a reader never sees half a file."""
+def write_text(path: pathlib.Path, text: str) -> None:
+    """Write a text file atomically (process 0 only): a reader never sees half of it."""
     if not is_primary():
         return
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2) + "\n")
+    tmp.write_text(text)
     tmp.replace(path)
+
+
+def write_json(path: pathlib.Path, payload) -> None:
+    """Write JSON atomically: a reader never sees half a file."""
+    write_text(path, json.dumps(payload, indent=2) + "\n")
 
 
 def same_json(found, recorded, rtol: float = 1e-5) -> bool:

@@ -106,6 +106,11 @@ def load_authorized_dataset(config: config_lib.Config, run_dir: pathlib.Path) ->
                                      "observation size / the number of actions)") from None
 
 
+# What a finished stage left that later stages read, and how to check it
+# (pipeline.check_resumed_inputs).
+FINISHED_OUTPUTS = {"authorized": load_authorized_dataset}
+
+
 def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """TCRL-DQN from a fresh initialization on source + unauthorized mazes, as many
     iterations as the source stage (twice its env steps)."""
@@ -157,7 +162,7 @@ def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict
 def run_report_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     from tcrl_jax import report
 
-    return report.write_maze_report(config, run_dir)
+    return {} if report.kept(config, run_dir) else report.write_maze_report(config, run_dir)
 
 
 def stages_for(config: config_lib.Config) -> list[tuple[str, callable]]:

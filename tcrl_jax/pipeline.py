@@ -279,7 +279,7 @@ def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict
 def run_report_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     from tcrl_jax import report
 
-    return report.write_transfer_report(config, run_dir)
+    return {} if report.kept(config, run_dir) else report.write_transfer_report(config, run_dir)
 
 
 def stages_for(config: config_lib.Config) -> list[tuple[str, callable]]:
@@ -370,7 +370,7 @@ def check_resumed_inputs(config: config_lib.Config, run_dir: pathlib.Path,
     if config.env.name == config_lib.MAZE:
         from tcrl_jax import maze_pipeline
 
-        checks = {"authorized": maze_pipeline.load_authorized_dataset}
+        checks = maze_pipeline.FINISHED_OUTPUTS
     else:
         checks = FINISHED_OUTPUTS
     names = [name for name, _ in stages]

@@ -19,17 +19,24 @@ import numpy as np
 
 from tcrl_jax import checkpoint, evaluation, loop
 from tcrl_jax import config as config_lib
-from tcrl_jax.logging import read_metrics, write_json
+from tcrl_jax.logging import read_metrics, write_json, write_text
 
 REPORT = "report.md"
+
+
+def kept(config: config_lib.Config, run_dir: pathlib.Path) -> bool:
+    """Whether the run's finished report stays as it is: a resume keeps it, as
+    loop.run_stage keeps a finished stage; `stage=report` writes it again."""
+    if config.stage == "report" or not (run_dir / REPORT).exists():
+        return False
+    print(f"[report] finished earlier: {run_dir / REPORT} (stage=report writes it again)")
+    return True
 
 
 def _publish(run_dir: pathlib.Path, lines: list[str]) -> None:
     """Write report.md last and atomically: its presence marks the stage finished
     (pipeline.is_finished), so a kill while writing must not leave half of it."""
-    tmp = run_dir / (REPORT + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(run_dir / REPORT)
+    write_text(run_dir / REPORT, "\n".join(lines) + "\n")
     print(f"# report: {run_dir / REPORT}")
 
 

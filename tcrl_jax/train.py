@@ -44,21 +44,12 @@ def usage() -> str:
 
 def run_stages(config: config_lib.Config, run_dir: pathlib.Path,
                stages: Sequence[tuple[str, Callable]]) -> None:
-    """Run `stages` ((name, function) pairs) of the run in `run_dir`, in order. A
-    finished report is kept unless `stage=report` asks for it again (the other stages
-    find their own outputs). A stop asked for where no stage's loop looked for it
+    """Run `stages` ((name, function) pairs) of the run in `run_dir`, in order; each
+    finds its own finished outputs. A stop asked for where no stage's loop looked for it
     (stopping.py) ends the run with stopping.Stopped once that stage has finished, if
     stages remain."""
-    from tcrl_jax import pipeline
-
     for index, (name, run) in enumerate(stages):
-        if name == "report" and config.stage != "report" and pipeline.is_finished(run_dir, name):
-            from tcrl_jax.report import REPORT
-
-            print(f"[report] finished earlier: {run_dir / REPORT} (stage=report writes it "
-                  "again)")
-            summary = {}
-        elif name == "report" and not sharding.is_primary():
+        if name == "report" and not sharding.is_primary():
             summary = {}  # the report reads files and computes nothing on the devices
         else:
             summary = run(config, run_dir)
