@@ -149,7 +149,9 @@ def _left_out(run_dir: pathlib.Path) -> set[pathlib.Path]:
 def pack(run_dir: pathlib.Path, tar: pathlib.Path) -> list[pathlib.Path]:
     """Pack `run_dir` (less `_left_out`) into `tar`, split into `tar`.partNN
     files of at most PART_BYTES when larger (an earlier call's files there are removed
-    first, so none of them is taken for this one); returns the files written."""
+    first, so none of them is taken for this one; its folder is made if missing);
+    returns the files written."""
+    tar.parent.mkdir(parents=True, exist_ok=True)
     for old in {tar, *archive_files(tar), *tar.parent.glob(f"{tar.name}*.tmp")}:
         old.unlink(missing_ok=True)
     left_out = _left_out(run_dir)

@@ -76,6 +76,10 @@ def test_packed_run_keeps_the_latest_checkpoints_and_finished_stages_policies(
     monkeypatch.setattr(pipeline_run, "PART_BYTES", 4096)
     parts = pipeline_run.pack(run_dir, out / "study.tgz")
     assert sorted(out.iterdir()) == parts
+    # --tar-dir need not exist yet (a local run; a device call's $OUT does).
+    monkeypatch.setattr(pipeline_run, "PART_BYTES", 2**30)
+    assert pipeline_run.pack(run_dir, tmp_path / "new" / "study.tgz") == [
+        tmp_path / "new" / "study.tgz"]
 
     shutil.rmtree(runs)  # the next device call starts bare
     monkeypatch.setattr(pipeline_run, "RUNS", runs)
