@@ -179,6 +179,16 @@ class MetricsLogger:
             self._tb.close()
 
 
+def duration(seconds: float) -> str:
+    """`seconds` as a person reads a wait: "45 s", "12 min 05 s", "3 h 20 min"."""
+    seconds = max(0, round(seconds))
+    hours, rest = divmod(seconds, 3600)
+    minutes, secs = divmod(rest, 60)
+    if hours:
+        return f"{hours:,} h {minutes:02d} min"
+    return f"{minutes} min {secs:02d} s" if minutes else f"{secs} s"
+
+
 class Progress:
     """`stage  steps/total  return  steps/s  ETA`, rewritten in place on a terminal.
 
@@ -201,7 +211,7 @@ class Progress:
             rate, eta = float("nan"), "…"
         else:
             rate = (step - self.first_step) / max(now, 1e-9)
-            eta = f"{(self.total - step) / rate:,.0f}s" if rate > 0 else "…"
+            eta = duration((self.total - step) / rate) if rate > 0 else "…"
         line = (f"[{self.stage}] {step:,}/{self.total:,} steps{self.each}  return "
                 f"{episode_return:8.2f}  {rate:,.0f} steps/s{' each' if self.each else ''}  "
                 f"ETA {eta}")

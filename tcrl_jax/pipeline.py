@@ -29,7 +29,7 @@ from tcrl_jax.agents.ppo import PPO, PPOConfig
 from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.tcrl.trainer import TCRL, authorized_data
-from tcrl_jax.logging import read_npz, write_json, write_npz
+from tcrl_jax.logging import duration, read_npz, write_json, write_npz
 from tcrl_jax.provenance import provenance
 
 
@@ -263,11 +263,10 @@ def cpu_notice(config: config_lib.Config) -> str | None:
             or config.env.name == config_lib.MAZE:
         return None
     steps = sum(planned_env_steps(config).values())
-    hours = steps / CPU_ENV_STEPS_PER_S / 3600
     return (f"# no accelerator: preset={config.preset} runs {steps:,} env steps, about "
-            f"{hours:,.1f} h on a 2-core CPU at ~{CPU_ENV_STEPS_PER_S:,} env steps/s (a GPU "
-            "runs many seeds and candidates at once). For a result in minutes: preset=smoke, "
-            "or env=maze.")
+            f"{duration(steps / CPU_ENV_STEPS_PER_S)} on a 2-core CPU at "
+            f"~{CPU_ENV_STEPS_PER_S:,} env steps/s (a GPU runs many seeds and candidates at "
+            "once). For a result in minutes: preset=smoke, or env=maze.")
 
 
 def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from tcrl_jax.logging import record_or_reuse_json, same_json
+from tcrl_jax.logging import duration, record_or_reuse_json, same_json
 
 
 def test_same_json_tolerates_last_bit_rounding_only():
@@ -34,3 +34,11 @@ def test_record_or_reuse_json_writes_then_returns_the_recorded_value(tmp_path):
     with pytest.raises(ValueError, match="targets drawn now differ"):
         record_or_reuse_json(path, [{"mass": 1.6}], ValueError, "targets")
     assert json.loads(path.read_text()) == drawn  # the refused draw left the file as it was
+
+
+@pytest.mark.parametrize("seconds, text", [
+    (0, "0 s"), (44.6, "45 s"), (59.5, "1 min 00 s"), (725, "12 min 05 s"),
+    (3599.4, "59 min 59 s"), (3600, "1 h 00 min"), (12_030, "3 h 20 min"),
+    (134_280, "37 h 18 min"), (-3, "0 s")])
+def test_duration_reads_as_seconds_minutes_or_hours(seconds, text):
+    assert duration(seconds) == text
