@@ -13,6 +13,8 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - table5: T_threshold at 0.8 and 1.2 times its default;
 - table6: η at 1e-5 and 5e-5; table7: λ at 1e-2 and 1e-4;
 - f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5);
+- readings_idp_cpu (not the paper's): two of those readings on inverted_double_pendulum
+  at a budget a 2-core CPU runs in about 20 minutes per run (reference f5_idp_cpu);
 - readings_hopper_fast (not the paper's): the reverse term's weight (β, η), TCRL's
   start (tcrl.start=source) and the KL term on the finished fast-preset hopper run (restore it with --unpack-dir
   experiments/carry), which is that study's reference.
@@ -129,6 +131,17 @@ def _hopper_fast(label: str, *overrides: str) -> Run:
     return Run(f"readings_hopper_fast_{label}", "hopper", (*HOPPER_FAST.overrides, *overrides))
 
 
+# Inverted double pendulum at a CPU budget (300K source env steps per seed, the paper's
+# 3M being ten times what PPO needs to solve it here): the hopper readings' question asked
+# where a whole pipeline runs in about 20 minutes on a 2-core CPU. Not the paper's budget.
+IDP_CPU = Run("f5_idp_cpu", "inverted_double_pendulum",
+              ("ppo.total_env_steps=300000", "authorized_env_steps=60000"))
+
+
+def _idp_cpu(label: str, *overrides: str) -> Run:
+    return Run(f"readings_idp_cpu_{label}", IDP_CPU.env, (*IDP_CPU.overrides, *overrides))
+
+
 _THRESHOLD = RandomizationConfig().threshold_fraction
 STUDIES = {
     "table1": Study("Table 1: transfer on three robots", TABLE1),
@@ -170,6 +183,13 @@ STUDIES = {
             _hopper_fast("beta_1", "tcrl.beta=1"),  # L_MMD = min(1, MMD): about 10x
             _hopper_fast("no_kl", "tcrl.use_kl=false")),
         reference=HOPPER_FAST),
+    "readings_idp_cpu": Study(
+        "TCRL's reverse-term weight and start on inverted_double_pendulum at a CPU budget", (
+            IDP_CPU,
+            _idp_cpu("beta_1_eta_3e-4", "tcrl.beta=1", "tcrl.eta=3e-4"),
+            _idp_cpu("start_source_beta_1_eta_3e-4", "tcrl.start=source", "tcrl.beta=1",
+                     "tcrl.eta=3e-4")),
+        reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
            for name, study in STUDIES.items()}

@@ -24,7 +24,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 7
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 7 + 3
 
 
 def test_halved_perturbation_halves_each_range():
@@ -82,13 +82,16 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
     unknown = studies.Run("x", "halfcheetah", ("tcrl.eta=1e-5", "ppo.learning_rate=1e-4"))
     assert studies.shared_stages(unknown) == ()  # ppo.* reaches the source stage
     # A study with its own reference: the overrides it shares with it are not its own.
-    hopper = studies.STUDIES["readings_hopper_fast"]
+    readings = ("readings_hopper_fast", "readings_idp_cpu")
     assert all(studies.STUDIES[name].reference == studies.CHEETAH
-               for name in studies.STUDIES if name != "readings_hopper_fast")
-    assert studies.shared_stages(hopper.reference, hopper.reference) == ()
-    assert all(studies.shared_stages(run, hopper.reference) == three
-               for run in hopper.runs[1:])
-    assert studies.shared_stages(hopper.runs[1]) == ()  # not a halfcheetah variant
+               for name in studies.STUDIES if name not in readings)
+    for name in readings:
+        study = studies.STUDIES[name]
+        assert study.reference == study.runs[0]
+        assert studies.shared_stages(study.reference, study.reference) == ()
+        assert all(studies.shared_stages(run, study.reference) == three
+                   for run in study.runs[1:])
+        assert studies.shared_stages(study.runs[1]) == ()  # not a halfcheetah variant
 
 
 def test_a_variant_starts_from_a_copy_of_the_reference_stages(tmp_path, monkeypatch):
