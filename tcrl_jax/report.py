@@ -78,8 +78,11 @@ def invocations(run_dir: pathlib.Path) -> tuple[list[dict], str]:
     report is redrawn elsewhere, was not made by its last invocation alone."""
     entries = json.loads((run_dir / "provenance.json").read_text())
     summary = invocation_summary(entries)
-    line = (f"Run in {len(entries)} invocation(s) from {summary['first_date']} to "
-            f"{summary['last_date']}: commit(s) {', '.join(map(str, summary['commits']))}; "
+    # Each entry is dated by its start, so one invocation has no span to show.
+    span = (f"1 invocation started {summary['first_date']}" if len(entries) == 1 else
+            f"{len(entries)} invocations started from {summary['first_date']} to "
+            f"{summary['last_date']}")
+    line = (f"Run in {span}: commit(s) {', '.join(map(str, summary['commits']))}; "
             + ", ".join(f"{device} ({count})" for device, count in summary["devices"].items())
             + "; each is listed in `provenance.json`")
     return entries, line

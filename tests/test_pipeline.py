@@ -329,3 +329,16 @@ def test_area_per_step_by_hand():
     assert report.area_per_step(np.array([0.0, 10.0, 20.0]), np.array([0.0, 10.0, 10.0])) \
         == pytest.approx(7.5)
     assert report.area_per_step(np.array([5.0]), np.array([3.0])) == 3.0
+
+
+def test_the_report_names_the_invocations_that_made_the_run(tmp_path):
+    entry = {"commit": "abc1234", "device": "cpu: cpu", "date": "2026-12-17T05:20:06+00:00"}
+    resumed = {**entry, "commit": "def5678", "date": "2026-12-17T06:00:00+00:00"}
+    (tmp_path / "provenance.json").write_text(json.dumps([entry]))
+    assert report.invocations(tmp_path)[1].startswith(
+        "Run in 1 invocation started 2026-12-17T05:20:06+00:00: commit(s) abc1234; "
+        "cpu: cpu (1)")
+    (tmp_path / "provenance.json").write_text(json.dumps([entry, resumed]))
+    assert report.invocations(tmp_path)[1].startswith(
+        "Run in 2 invocations started from 2026-12-17T05:20:06+00:00 to "
+        "2026-12-17T06:00:00+00:00: commit(s) abc1234, def5678; cpu: cpu (2)")
