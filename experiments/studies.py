@@ -127,8 +127,13 @@ def _sweep(prefix: str, key: str, points) -> tuple[Run, ...]:
 HOPPER_FAST = Run("table1_hopper_fast", "hopper", ("preset=fast", "checkpoint_env_state=false"))
 
 
+def _reading(reference: Run, study: str, label: str, *overrides: str) -> Run:
+    """Run `<study>_<label>`: `reference`'s robot and settings plus `overrides`."""
+    return Run(f"{study}_{label}", reference.env, (*reference.overrides, *overrides))
+
+
 def _hopper_fast(label: str, *overrides: str) -> Run:
-    return Run(f"readings_hopper_fast_{label}", "hopper", (*HOPPER_FAST.overrides, *overrides))
+    return _reading(HOPPER_FAST, "readings_hopper_fast", label, *overrides)
 
 
 # Inverted double pendulum at a CPU budget (300K source env steps per seed, the paper's
@@ -139,7 +144,7 @@ IDP_CPU = Run("f5_idp_cpu", "inverted_double_pendulum",
 
 
 def _idp_cpu(label: str, *overrides: str) -> Run:
-    return Run(f"readings_idp_cpu_{label}", IDP_CPU.env, (*IDP_CPU.overrides, *overrides))
+    return _reading(IDP_CPU, "readings_idp_cpu", label, *overrides)
 
 
 _THRESHOLD = RandomizationConfig().threshold_fraction
