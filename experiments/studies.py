@@ -194,13 +194,14 @@ STUDIES = {
             _idp_cpu("beta_1_eta_3e-4", "tcrl.beta=1", "tcrl.eta=3e-4"),
             _idp_cpu("start_source_beta_1_eta_3e-4", "tcrl.start=source", "tcrl.beta=1",
                      "tcrl.eta=3e-4"),
-            # Which term costs the source return at β = 1: the +L_MMD bonus (0.26-0.66
-            # at the end of the run above, against a source objective of 0.02-0.05) or
-            # the reverse term; and whether a 10x KL anchor to π_auth gives it back.
+            # Which term makes β = 1, η = 3e-4 selective, and which costs the source
+            # return: the run without the +L_MMD bonus, the run with the bonus alone (no
+            # reverse term), and whether a 10x KL anchor to π_auth keeps the source.
             _idp_cpu("beta_1_eta_3e-4_no_bonus", "tcrl.beta=1", "tcrl.eta=3e-4",
                      "tcrl.mmd_bonus=0"),
             _idp_cpu("beta_1_eta_3e-4_lam_1e-2", "tcrl.beta=1", "tcrl.eta=3e-4",
-                     "tcrl.lam=1e-2")),
+                     "tcrl.lam=1e-2"),
+            _idp_cpu("beta_1_no_reverse", "tcrl.beta=1", "tcrl.use_reverse=false")),
         reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
