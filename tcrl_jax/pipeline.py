@@ -19,6 +19,7 @@ import dataclasses
 import json
 import pathlib
 import time
+from collections.abc import Sequence
 
 import jax
 import numpy as np
@@ -256,14 +257,21 @@ def planned_env_steps(config: config_lib.Config) -> dict[str, int]:
     return planned
 
 
-def cpu_notice(config: config_lib.Config) -> str | None:
-    """What a run without an accelerator will cost, and how to get a result in minutes
-    (None for env=maze, a minute on a CPU)."""
+def cpu_notice(config: config_lib.Config, stages: Sequence[str],
+               run_dir: pathlib.Path) -> str | None:
+    """What the `stages` still unfinished in `run_dir` will cost without an accelerator,
+    and how to get a result in minutes (None for env=maze, a minute on a CPU, or when
+    nothing is left to train)."""
     if jax.default_backend() != "cpu" or config.preset == "smoke" \
             or config.env.name == config_lib.MAZE:
         return None
-    steps = sum(planned_env_steps(config).values())
-    return (f"# no accelerator: preset={config.preset} runs {steps:,} env steps, about "
+    planned = planned_env_steps(config)
+    left = [name for name in stages if name in planned and not is_finished(run_dir, name)]
+    if not left:
+        return None
+    steps = sum(planned[name] for name in left)
+    which = "" if len(left) == len(planned) else f" in its unfinished stages ({', '.join(left)})"
+    return (f"# no accelerator: preset={config.preset} runs {steps:,} env steps{which}, about "
             f"{duration(steps / CPU_ENV_STEPS_PER_S)} on a 2-core CPU at "
             f"~{CPU_ENV_STEPS_PER_S:,} env steps/s (a GPU runs many seeds and candidates at "
             "once). For a result in minutes: preset=smoke, or env=maze.")

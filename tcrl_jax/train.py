@@ -98,7 +98,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     run_dir = pipeline.run_dir_for(config)
     print(f"# run folder: {run_dir}" + (" (resumed)" if config.resume else ""))
-    notice = pipeline.cpu_notice(config)
+    notice = pipeline.cpu_notice(config, [name for name, _ in stages], run_dir)
     if notice:
         print(notice)
     print(f"# stages: {', '.join(name for name, _ in stages)}")

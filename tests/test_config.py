@@ -162,3 +162,23 @@ def test_eval_mode_auto_evaluates_alongside_only_on_one_accelerator(monkeypatch)
     assert not parse(["env=maze"]).eval_alongside()
     monkeypatch.setattr(jax, "device_count", lambda: 2)  # devices split the training envs
     assert not parse(["env=hopper"]).eval_alongside()
+
+
+def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
+    from tcrl_jax import loop, pipeline
+
+    config = config_lib.parse_overrides(["env=inverted_double_pendulum",
+                                         "ppo.total_env_steps=300000"])
+    names = [name for name, _ in pipeline.stages_for(config)]
+    planned = pipeline.planned_env_steps(config)
+    fresh = pipeline.cpu_notice(config, names, tmp_path / "not-started")
+    assert f"runs {sum(planned.values()):,} env steps, about" in fresh  # every stage
+    for stage in ("source", "authorized"):
+        (tmp_path / stage).mkdir()
+        (tmp_path / stage / loop.SUMMARY).write_text("{}")
+    left = sum(planned[name] for name in ("randomization", "tcrl", "transfer"))
+    assert (f"runs {left:,} env steps in its unfinished stages (randomization, tcrl, "
+            "transfer)") in pipeline.cpu_notice(config, names, tmp_path)
+    assert f"runs {planned['tcrl']:,} env steps in its unfinished stages (tcrl)" in \
+        pipeline.cpu_notice(config, ["tcrl"], tmp_path)  # stage=tcrl
+    assert pipeline.cpu_notice(config, ["source", "report"], tmp_path) is None
