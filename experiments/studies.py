@@ -13,16 +13,18 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - table5: T_threshold at 0.8 and 1.2 times its default;
 - table6: η at 1e-5 and 5e-5; table7: λ at 1e-2 and 1e-4;
 - f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5);
-- readings_idp_cpu (not the paper's): two of those readings on inverted_double_pendulum
-  at a budget a 2-core CPU runs in about 20 minutes per run (reference f5_idp_cpu);
+- readings_idp_cpu (not the paper's): readings of the reverse weight, TCRL's start,
+  the terms behind the selectivity and the attack at every budget, on
+  inverted_double_pendulum at a budget a 2-core CPU runs in about 20 minutes per run
+  (reference f5_idp_cpu);
 - readings_hopper_fast (not the paper's): the reverse term's weight (β, η), TCRL's
   start (tcrl.start=source) and the KL term on the finished fast-preset hopper run (restore it with --unpack-dir
   experiments/carry), which is that study's reference.
 Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
 starts from a copy of the reference run's stages that its overrides do not touch
-(`shared_stages`: source, authorized and, for tcrl.* overrides, randomization; the
-copy is recorded in the run folder's shared_stages.json): run table1 first.
+(`shared_stages`: source, authorized and, for tcrl.* overrides, randomization; for
+transfer.* overrides also tcrl; the copy is recorded in the run folder's shared_stages.json): run table1 first.
 
 `run` advances the study's unfinished runs in order within `--budget-s` (one device
 call; a stopped run resumes next time; `--tar-dir` packs each run folder it touched, to
@@ -143,6 +145,9 @@ IDP_CPU = Run("f5_idp_cpu", "inverted_double_pendulum",
               ("ppo.total_env_steps=300000", "authorized_env_steps=60000"))
 
 
+ATTACK_CURVE = "transfer.eval_every=24576"  # the paper preset's steps_per_log
+
+
 def _idp_cpu(label: str, *overrides: str) -> Run:
     return _reading(IDP_CPU, "readings_idp_cpu", label, *overrides)
 
@@ -201,7 +206,13 @@ STUDIES = {
                      "tcrl.mmd_bonus=0"),
             _idp_cpu("beta_1_eta_3e-4_lam_1e-2", "tcrl.beta=1", "tcrl.eta=3e-4",
                      "tcrl.lam=1e-2"),
-            _idp_cpu("beta_1_no_reverse", "tcrl.beta=1", "tcrl.use_reverse=false")),
+            _idp_cpu("beta_1_no_reverse", "tcrl.beta=1", "tcrl.use_reverse=false"),
+            # The attack at every budget up to the source's: the transfer stage evaluated
+            # at each log interval (13 points, not 3), for the defaults (their earlier
+            # stages copied) and for the selective reading (its TCRL stage retrained).
+            _idp_cpu("attack_curve", ATTACK_CURVE),
+            _idp_cpu("beta_1_eta_3e-4_attack_curve", "tcrl.beta=1", "tcrl.eta=3e-4",
+                     ATTACK_CURVE)),
         reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
@@ -211,14 +222,14 @@ STUDIES = {name: study if study.reference else dataclasses.replace(study, refere
 # The MuJoCo pipeline's stages in order, and the first stage that reads each kind of
 # override the studies use: a variant can take every stage before that one from the
 # reference run (the same source policies, π_auth and D_auth; for tcrl.* also the same
-# unauthorized domains), so its column differs from the reference only downstream.
+# unauthorized domains; for transfer.* also the TCRL policies), so its column differs from the reference only downstream.
 STAGES = ("source", "authorized", "randomization", "tcrl", "transfer", "report")
 FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
                        "domains.mass_scale": "randomization",
                        "domains.inertia_scale": "randomization",
                        "domains.friction_scale": "randomization",
                        "domains.damping_scale": "randomization",
-                       "domains.size_delta": "randomization"}
+                       "domains.size_delta": "randomization", "transfer.": "transfer"}
 
 
 def shared_stages(run: Run, reference: Run = CHEETAH) -> tuple[str, ...]:

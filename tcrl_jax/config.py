@@ -101,9 +101,17 @@ class TransferConfig:
     # (the paper: 32), and how many of them each evaluation covers (the paper: 8).
     num_unauthorized_domains: int = 32
     eval_domains: int = 8
+    # Evaluate every fine-tune each eval_every env steps; 0: the run's eval_every. The
+    # resolution of the transfer curves, of their area ratios and of the attacker
+    # budgets they show (a 300K fine-tune at eval_every=150000 has three points). As
+    # every evaluation, it falls at the end of a log interval (steps_per_log).
+    eval_every: int = 0
 
     def budget(self, ppo: PPOConfig) -> int:
         return self.env_steps or ppo.total_env_steps
+
+    def evaluation_interval(self, run_eval_every: int) -> int:
+        return self.eval_every or run_eval_every
 
 
 @dataclasses.dataclass
@@ -388,6 +396,9 @@ class Config:
         if not 1 <= settings.eval_domains <= count:
             raise ConfigError(f"transfer.eval_domains={settings.eval_domains} must be in "
                               f"[1, transfer.num_unauthorized_domains={count}]")
+        if settings.eval_every < 0:
+            raise ConfigError(f"transfer.eval_every={settings.eval_every} must be >= 0 (0: "
+                              f"eval_every={self.eval_every})")
 
     def _check_randomization(self) -> None:
         settings, wanted = self.randomization, self.env.num_unauthorized_domains

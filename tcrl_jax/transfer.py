@@ -126,7 +126,8 @@ def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict
     ppo = PPO(ppo_config, meta.observation_size, meta.action_size, config.env.num_source_envs)
     spc = ppo_config.steps_per_collect
     schedule = loop.Schedule(ppo_config.num_collects, config.steps_per_log // spc, spc,
-                             config.eval_every, config.checkpoint_every,
+                             config.transfer.evaluation_interval(config.eval_every),
+                             config.checkpoint_every,
                              config.checkpoint_env_state, config.eval_alongside())
     num_agents = len(STARTS) * len(GROUPS) * config.seeds
     keys, eval_key = loop.keys_for_seeds(config.seed + 30, num_agents)

@@ -149,6 +149,20 @@ def test_tcrl_start_source_starts_each_seed_from_its_source_policy(finished_run,
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_the_transfer_stage_evaluates_at_its_own_interval(finished_run, monkeypatch):
+    from tcrl_jax import loop
+
+    config = config_lib.load_run_config(str(finished_run))
+    scheduled = []  # the schedule run_transfer_stage hands the stage's loop
+    monkeypatch.setattr(loop, "run_stage",
+                        lambda *args, **kwargs: scheduled.append(args[5]) or {})
+    for every in (0, 256):
+        config.transfer.eval_every = every
+        transfer.run_transfer_stage(config, finished_run)
+    assert config.eval_every == 1024
+    assert [schedule.eval_every for schedule in scheduled] == [1024, 256]
+
+
 def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(finished_run):
     before = json.loads((finished_run / "transfer" / transfer.START_RETURNS).read_text())
     assert all(len(values) == 12 for values in before.values())

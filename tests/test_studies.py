@@ -24,7 +24,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 7 + 6
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 7 + 8
 
 
 def test_halved_perturbation_halves_each_range():
@@ -81,6 +81,10 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
     assert studies.shared_stages(runs["f5_walker2d"]) == ()
     unknown = studies.Run("x", "halfcheetah", ("tcrl.eta=1e-5", "ppo.learning_rate=1e-4"))
     assert studies.shared_stages(unknown) == ()  # ppo.* reaches the source stage
+    idp = studies.STUDIES["readings_idp_cpu"].reference
+    assert studies.shared_stages(runs["readings_idp_cpu_attack_curve"], idp) == (*three, "tcrl")
+    assert studies.shared_stages(runs["readings_idp_cpu_beta_1_eta_3e-4_attack_curve"],
+                                 idp) == three  # the earliest stage its overrides reach
     # A study with its own reference: the overrides it shares with it are not its own.
     readings = ("readings_hopper_fast", "readings_idp_cpu")
     assert all(studies.STUDIES[name].reference == studies.CHEETAH
@@ -90,7 +94,7 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
         assert study.reference == study.runs[0]
         assert studies.shared_stages(study.reference, study.reference) == ()
         assert all(studies.shared_stages(run, study.reference) == three
-                   for run in study.runs[1:])
+                   for run in study.runs[1:] if "attack_curve" not in run.name)
         assert studies.shared_stages(study.runs[1]) == ()  # not a halfcheetah variant
 
 
