@@ -263,6 +263,27 @@ def transfer_curves(run_dir: pathlib.Path) -> dict[int, tuple[np.ndarray, np.nda
             for agent, (steps, values) in curves.items()}
 
 
+def by_attacker_budget(curves: dict, num_seeds: int) -> dict[str, Any]:
+    """What a thief gets at each budget up to the fine-tune's: at every evaluation step
+    all agents logged, the mean deterministic return over seeds of each start on each
+    group, and the TCRL and PPO starts' ratios to scratch on the same group."""
+    from tcrl_jax.transfer import GROUPS, STARTS, agents_of
+
+    at = {agent: dict(zip(steps.tolist(), values.tolist()))
+          for agent, (steps, values) in curves.items()}
+    common = sorted(set.intersection(*(set(values) for values in at.values())))
+    mean = {start: {group: [float(np.mean([at[a][s] for a in agents_of(start, group, num_seeds)]))
+                            for s in common]
+                    for group in GROUPS}
+            for start in STARTS}
+    vs_scratch = {start: {group: [value / scratch for value, scratch
+                                  in zip(mean[start][group], mean["scratch"][group])]
+                          for group in GROUPS}
+                  for start in ("tcrl", "ppo")}
+    return {"env_steps": [int(s) for s in common], "mean_return": mean,
+            "vs_scratch_same_group": vs_scratch}
+
+
 def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
     """Per start and group: the deterministic evaluation return before the fine-tune
     (where recorded), at its end and per step of it (the area under `transfer_curves`),
@@ -289,7 +310,8 @@ def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
                 per_seed[start][group]["before_finetune"] = starts
     results = {"final_return": final, "area_per_step": area, "per_seed": per_seed,
                "ratios_final": table1_ratios(final), "ratios_area": table1_ratios(area),
-               "area_from_step_0": from_zero}
+               "area_from_step_0": from_zero,
+               "by_attacker_budget": by_attacker_budget(curves, num_seeds)}
     if from_zero:
         results["return_before_finetune"] = before
     return results
@@ -352,6 +374,26 @@ def _plot_transfer(config: config_lib.Config, run_dir: pathlib.Path, path: pathl
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def budget_table(budgets: dict[str, Any]) -> list[str]:
+    """report.md's section on `by_attacker_budget`."""
+    mean, ratio = budgets["mean_return"], budgets["vs_scratch_same_group"]
+    lines = ["## By attacker budget", "",
+             "What a thief has after each number of fine-tune env steps (every evaluation "
+             "of the fine-tunes, `transfer.eval_every`): the mean deterministic return from "
+             "scratch, and the TCRL and PPO starts' returns divided by it, on the same "
+             "group. Below 100 %, starting from the policy is worse than starting afresh.", "",
+             "| env steps | scratch, authorized | TCRL ÷ scratch | PPO ÷ scratch "
+             "| scratch, unauthorized | TCRL ÷ scratch | PPO ÷ scratch |",
+             "|---:|---:|---:|---:|---:|---:|---:|"]
+    for i, steps in enumerate(budgets["env_steps"]):
+        cells = [f"{steps:,}"]
+        for group in ("authorized", "unauthorized"):
+            cells += [f"{mean['scratch'][group][i]:.1f}",
+                      *(f"{100 * ratio[start][group][i]:.1f} %" for start in ("tcrl", "ppo"))]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
@@ -420,6 +462,7 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
               f"unauthorized {pct(rf['tcrl_unauthorized_vs_scratch_same_group'])} (final). "
               "The area per step is the mean of the evaluation curve over the fine-tune, "
               + ("from step 0." if results["area_from_step_0"] else
-                 "from its first evaluation (this run has no step-0 evaluation).")]
+                 "from its first evaluation (this run has no step-0 evaluation)."), ""]
+    lines += budget_table(results["by_attacker_budget"])
     _publish(run_dir, lines)
     return results

@@ -182,7 +182,15 @@ def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(fin
                 np.testing.assert_array_equal(steps[1:], logged[agent][0])
                 assert results["per_seed"][start][group]["area_per_step"][seed] == \
                     pytest.approx(report.area_per_step(steps, values))
+    # The last attacker budget is the fine-tune's end: Table 1's same-group ratios.
+    last = {g: r[-1] for g, r in results["by_attacker_budget"]["vs_scratch_same_group"]
+            ["tcrl"].items()}
+    assert last["unauthorized"] == pytest.approx(
+        results["ratios_final"]["tcrl_unauthorized_vs_scratch_same_group"])
+    assert last["authorized"] == pytest.approx(
+        results["ratios_final"]["tcrl_authorized_vs_scratch_same_group"])
     assert "Before any fine-tuning" in (finished_run / "report.md").read_text()
+    assert "## By attacker budget" in (finished_run / "report.md").read_text()
 
 
 def test_protection_check_evaluates_each_policy_as_a_plain_evaluation_would(finished_run):
@@ -337,6 +345,33 @@ def test_table1_ratios_by_hand():
     assert ratios["ppo_unauthorized_ratio"] == pytest.approx(0.8)
     assert ratios["tcrl_authorized_vs_scratch_same_group"] == pytest.approx(0.825)
     assert ratios["tcrl_unauthorized_vs_scratch_same_group"] == pytest.approx(0.6)
+
+
+def test_returns_by_attacker_budget_by_hand():
+    # Two seeds; every agent evaluated at 0, 10 and 20 env steps, agent 0 also at 5.
+    steps = np.array([0.0, 10.0, 20.0])
+    values = {("ppo", "authorized"): [(1, 2, 3), (3, 4, 5)],
+              ("ppo", "unauthorized"): [(10, 10, 10), (10, 10, 30)],
+              ("tcrl", "authorized"): [(2, 4, 6), (2, 4, 6)],
+              ("tcrl", "unauthorized"): [(1, 1, 1), (1, 3, 5)],
+              ("scratch", "authorized"): [(1, 2, 4), (1, 2, 4)],
+              ("scratch", "unauthorized"): [(2, 4, 10), (2, 8, 10)]}
+    curves = {}
+    for (start, group), per_seed in values.items():
+        for agent, seed_values in zip(transfer.agents_of(start, group, 2), per_seed):
+            curves[agent] = (steps, np.array(seed_values, float))
+    curves[0] = (np.array([0.0, 5.0, 10.0, 20.0]), np.array([1.0, 9.0, 2.0, 3.0]))
+    budgets = report.by_attacker_budget(curves, 2)
+    assert budgets["env_steps"] == [0, 10, 20]  # the steps every agent logged
+    assert budgets["mean_return"]["ppo"]["authorized"] == [2, 3, 4]
+    assert budgets["mean_return"]["scratch"]["unauthorized"] == [2, 6, 10]
+    ratio = budgets["vs_scratch_same_group"]
+    assert ratio["tcrl"]["unauthorized"] == pytest.approx([0.5, 2 / 6, 0.3])
+    assert ratio["tcrl"]["authorized"] == pytest.approx([2, 2, 1.5])
+    assert ratio["ppo"]["unauthorized"] == pytest.approx([5, 10 / 6, 2])
+    assert "scratch" not in ratio
+    table = report.budget_table(budgets)
+    assert "| 10 | 2.0 | 200.0 % | 150.0 % | 6.0 | 33.3 % | 166.7 % |" in table
 
 
 def test_area_per_step_by_hand():
