@@ -218,8 +218,11 @@ def check_same_comparison(previous: dict, path: pathlib.Path, name: str,
     run_dir = pipeline_run.run_folder(name)
     if run_dir is None:
         return
-    saved = json.loads((run_dir / config_lib.RUN_CONFIG).read_text())
-    wanted = json.loads(json.dumps(config_lib.to_dict(config)))  # tuples as saved: lists
+    # Both as this version reads them: a key newer than the saved run takes its default.
+    as_read = lambda c: json.loads(json.dumps(config_lib.to_dict(c)))  # noqa: E731 (lists)
+    saved = as_read(config_lib.from_dict(json.loads((run_dir / config_lib.RUN_CONFIG)
+                                                    .read_text())))
+    wanted = as_read(config)
     differing = sorted(k for k in wanted if k != "run_root" and saved.get(k) != wanted[k])
     if differing:
         raise SystemExit(f"error: {run_dir} was started with other {differing}; choose "

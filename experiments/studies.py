@@ -24,7 +24,8 @@ Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
 starts from a copy of the reference run's stages that its overrides do not touch
 (`shared_stages`: source, authorized and, for tcrl.* overrides, randomization; for
-transfer.* overrides also tcrl; the copy is recorded in the run folder's shared_stages.json): run table1 first.
+transfer.* overrides also tcrl; the copy is recorded in the run folder's
+shared_stages.json): run table1 first.
 
 `run` advances the study's unfinished runs in order within `--budget-s` (one device
 call; a stopped run resumes next time; `--tar-dir` packs each run folder it touched, to
@@ -145,7 +146,8 @@ IDP_CPU = Run("f5_idp_cpu", "inverted_double_pendulum",
               ("ppo.total_env_steps=300000", "authorized_env_steps=60000"))
 
 
-ATTACK_CURVE = "transfer.eval_every=24576"  # the paper preset's steps_per_log
+# The transfer stage evaluated at every log interval.
+ATTACK_CURVE = f"transfer.eval_every={config_lib.Config().steps_per_log}"
 
 
 def _idp_cpu(label: str, *overrides: str) -> Run:
@@ -194,7 +196,8 @@ STUDIES = {
             _hopper_fast("no_kl", "tcrl.use_kl=false")),
         reference=HOPPER_FAST),
     "readings_idp_cpu": Study(
-        "TCRL's reverse-term weight and start on inverted_double_pendulum at a CPU budget", (
+        "TCRL's reverse-term weight, start and terms, and the attack by budget, on "
+        "inverted_double_pendulum at a CPU budget", (
             IDP_CPU,
             _idp_cpu("beta_1_eta_3e-4", "tcrl.beta=1", "tcrl.eta=3e-4"),
             _idp_cpu("start_source_beta_1_eta_3e-4", "tcrl.start=source", "tcrl.beta=1",
@@ -207,11 +210,15 @@ STUDIES = {
             _idp_cpu("beta_1_eta_3e-4_lam_1e-2", "tcrl.beta=1", "tcrl.eta=3e-4",
                      "tcrl.lam=1e-2"),
             _idp_cpu("beta_1_no_reverse", "tcrl.beta=1", "tcrl.use_reverse=false"),
-            # The attack at every budget up to the source's: the transfer stage evaluated
-            # at each log interval (13 points, not 3), for the defaults (their earlier
-            # stages copied) and for the selective reading (its TCRL stage retrained).
+            # The attack at every budget up to the source's: 14 points per fine-tune with
+            # step 0, not 3, for the defaults (their earlier stages copied) and for the
+            # selective reading (its TCRL stage retrained).
             _idp_cpu("attack_curve", ATTACK_CURVE),
             _idp_cpu("beta_1_eta_3e-4_attack_curve", "tcrl.beta=1", "tcrl.eta=3e-4",
+                     ATTACK_CURVE),
+            # A reverse term 3x stronger again: does it make the fine-tune resist, as the
+            # strongest hopper reading's did, and at what cost to the source?
+            _idp_cpu("beta_1_eta_1e-3_attack_curve", "tcrl.beta=1", "tcrl.eta=1e-3",
                      ATTACK_CURVE)),
         reference=IDP_CPU),
 }
@@ -222,14 +229,16 @@ STUDIES = {name: study if study.reference else dataclasses.replace(study, refere
 # The MuJoCo pipeline's stages in order, and the first stage that reads each kind of
 # override the studies use: a variant can take every stage before that one from the
 # reference run (the same source policies, π_auth and D_auth; for tcrl.* also the same
-# unauthorized domains; for transfer.* also the TCRL policies), so its column differs from the reference only downstream.
+# unauthorized domains; for transfer.* also the TCRL policies), so its column differs
+# from the reference only downstream.
 STAGES = ("source", "authorized", "randomization", "tcrl", "transfer", "report")
 FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
                        "domains.mass_scale": "randomization",
                        "domains.inertia_scale": "randomization",
                        "domains.friction_scale": "randomization",
                        "domains.damping_scale": "randomization",
-                       "domains.size_delta": "randomization", "transfer.": "transfer"}
+                       "domains.size_delta": "randomization",
+                       "transfer.": "transfer"}
 
 
 def shared_stages(run: Run, reference: Run = CHEETAH) -> tuple[str, ...]:

@@ -101,16 +101,16 @@ class TransferConfig:
     # (the paper: 32), and how many of them each evaluation covers (the paper: 8).
     num_unauthorized_domains: int = 32
     eval_domains: int = 8
-    # Evaluate every fine-tune each eval_every env steps; 0: the run's eval_every. The
-    # resolution of the transfer curves, of their area ratios and of the attacker
-    # budgets they show (a 300K fine-tune at eval_every=150000 has three points). As
-    # every evaluation, it falls at the end of a log interval (steps_per_log).
+    # Evaluate every fine-tune each eval_every env steps (at the first collect past each
+    # multiple); 0: the run's eval_every. The resolution of the transfer curves, of
+    # their area ratios and of the attacker budgets the report lists: a 300K fine-tune
+    # at eval_every=150000 has three points with step 0.
     eval_every: int = 0
 
     def budget(self, ppo: PPOConfig) -> int:
         return self.env_steps or ppo.total_env_steps
 
-    def evaluation_interval(self, run_eval_every: int) -> int:
+    def resolved_eval_every(self, run_eval_every: int) -> int:
         return self.eval_every or run_eval_every
 
 

@@ -55,6 +55,13 @@ class Schedule:
         return every > 0 and after // every > before // every
 
 
+def collects_between_syncs(steps_per_log: int, eval_every: int, steps_per_collect: int) -> int:
+    """A Schedule's collects per compiled call: a log interval's, or fewer where
+    evaluations, which start between calls, are due more often (down to one collect)."""
+    every = min(steps_per_log, eval_every or steps_per_log)
+    return max(1, every // steps_per_collect)
+
+
 def default_seed_batching() -> str:
     """How the seed axis is batched: `vmap` on accelerators; `map` (a `lax.map`, one
     seed after another inside the same program) on CPU, where XLA's CPU runtime in

@@ -103,8 +103,9 @@ def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, polici
     spc = ppo_config.steps_per_collect
     # Host syncs no further apart than the evaluations, which set the converge-time
     # resolution.
-    every = min(config.steps_per_log, config.randomization.eval_every or config.steps_per_log)
-    schedule = loop.Schedule(budget // spc, max(1, every // spc), spc,
+    per_call = loop.collects_between_syncs(config.steps_per_log,
+                                           config.randomization.eval_every, spc)
+    schedule = loop.Schedule(budget // spc, per_call, spc,
                              config.randomization.eval_every, config.checkpoint_every,
                              config.checkpoint_env_state, config.eval_alongside())
     train_key, eval_key = jax.random.split(key)

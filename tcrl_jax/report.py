@@ -265,8 +265,10 @@ def transfer_curves(run_dir: pathlib.Path) -> dict[int, tuple[np.ndarray, np.nda
 
 def by_attacker_budget(curves: dict, num_seeds: int) -> dict[str, Any]:
     """What a thief gets at each budget up to the fine-tune's: at every evaluation step
-    all agents logged, the mean deterministic return over seeds of each start on each
-    group, and the TCRL and PPO starts' ratios to scratch on the same group."""
+    all agents logged (step 0 and the end included), the mean deterministic return over
+    seeds of each start on each group, and the TCRL and PPO starts' ratios to scratch
+    on the same group (None where scratch's mean is not positive: no ratio reads
+    right there, as at halfcheetah's negative returns of a fresh policy)."""
     from tcrl_jax.transfer import GROUPS, STARTS, agents_of
 
     at = {agent: dict(zip(steps.tolist(), values.tolist()))
@@ -276,7 +278,7 @@ def by_attacker_budget(curves: dict, num_seeds: int) -> dict[str, Any]:
                             for s in common]
                     for group in GROUPS}
             for start in STARTS}
-    vs_scratch = {start: {group: [value / scratch for value, scratch
+    vs_scratch = {start: {group: [value / scratch if scratch > 0 else None for value, scratch
                                   in zip(mean[start][group], mean["scratch"][group])]
                           for group in GROUPS}
                   for start in ("tcrl", "ppo")}
@@ -287,7 +289,8 @@ def by_attacker_budget(curves: dict, num_seeds: int) -> dict[str, Any]:
 def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
     """Per start and group: the deterministic evaluation return before the fine-tune
     (where recorded), at its end and per step of it (the area under `transfer_curves`),
-    as means over seeds and per seed, and Table 1's ratios from the last two."""
+    as means over seeds and per seed; Table 1's ratios from the last two; and the
+    returns and ratios to scratch at every attacker budget (`by_attacker_budget`)."""
     from tcrl_jax.transfer import GROUPS, STARTS, agents_of
 
     final: dict[str, dict[str, float]] = {}
@@ -379,11 +382,16 @@ def _plot_transfer(config: config_lib.Config, run_dir: pathlib.Path, path: pathl
 def budget_table(budgets: dict[str, Any]) -> list[str]:
     """report.md's section on `by_attacker_budget`."""
     mean, ratio = budgets["mean_return"], budgets["vs_scratch_same_group"]
+
+    def pct(value: float | None) -> str:
+        return "–" if value is None else f"{100 * value:.1f} %"
+
     lines = ["## By attacker budget", "",
              "What a thief has after each number of fine-tune env steps (every evaluation "
-             "of the fine-tunes, `transfer.eval_every`): the mean deterministic return from "
-             "scratch, and the TCRL and PPO starts' returns divided by it, on the same "
-             "group. Below 100 %, starting from the policy is worse than starting afresh.", "",
+             "of the fine-tunes, `transfer.eval_every`, from step 0 to the end): the mean "
+             "deterministic return from scratch, and the TCRL and PPO starts' returns "
+             "divided by it, on the same group. Below 100 %, starting from the policy is "
+             "worse than starting afresh; `–`: scratch's return is not positive there.", "",
              "| env steps | scratch, authorized | TCRL ÷ scratch | PPO ÷ scratch "
              "| scratch, unauthorized | TCRL ÷ scratch | PPO ÷ scratch |",
              "|---:|---:|---:|---:|---:|---:|---:|"]
@@ -391,13 +399,14 @@ def budget_table(budgets: dict[str, Any]) -> list[str]:
         cells = [f"{steps:,}"]
         for group in ("authorized", "unauthorized"):
             cells += [f"{mean['scratch'][group][i]:.1f}",
-                      *(f"{100 * ratio[start][group][i]:.1f} %" for start in ("tcrl", "ppo"))]
+                      *(pct(ratio[start][group][i]) for start in ("tcrl", "ppo"))]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
 def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
-    """report.md with Fig. 6, Fig. 7 and Table 1, and report/transfer.json."""
+    """report.md with Fig. 6, Fig. 7, Table 1 and the table by attacker budget, and
+    report/transfer.json."""
     out_dir = run_dir / "report"
     out_dir.mkdir(exist_ok=True)
     results = transfer_results(run_dir, config.seeds)

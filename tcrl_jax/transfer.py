@@ -125,8 +125,10 @@ def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict
     meta = config.checkpoint_meta("ppo")
     ppo = PPO(ppo_config, meta.observation_size, meta.action_size, config.env.num_source_envs)
     spc = ppo_config.steps_per_collect
-    schedule = loop.Schedule(ppo_config.num_collects, config.steps_per_log // spc, spc,
-                             config.transfer.evaluation_interval(config.eval_every),
+    # Host syncs no further apart than the evaluations: the curves' resolution.
+    eval_every = config.transfer.resolved_eval_every(config.eval_every)
+    per_call = loop.collects_between_syncs(config.steps_per_log, eval_every, spc)
+    schedule = loop.Schedule(ppo_config.num_collects, per_call, spc, eval_every,
                              config.checkpoint_every,
                              config.checkpoint_env_state, config.eval_alongside())
     num_agents = len(STARTS) * len(GROUPS) * config.seeds

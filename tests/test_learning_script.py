@@ -53,7 +53,9 @@ def test_a_comparison_is_not_continued_under_other_settings(tmp_path, monkeypatc
     run_dir = tmp_path / "learning_hopper_t" / "run"
     run_dir.mkdir(parents=True)
     saved = config_lib.parse_overrides(["env=hopper", *chosen, f"run_root={run_dir.parent}"])
-    (run_dir / "config.json").write_text(json.dumps(config_lib.to_dict(saved)))
+    raw = config_lib.to_dict(saved)
+    del raw["transfer"]["eval_every"]  # saved by a version before that key: its default
+    (run_dir / "config.json").write_text(json.dumps(raw))
     learning.check_same_comparison({"overrides": chosen}, tmp_path / "r.json",
                                    "learning_hopper_t", config, chosen)  # the same: accepted
     other = ["algo=ppo", "preset=smoke", "seeds=3", "ppo.total_env_steps=2048"]

@@ -505,3 +505,10 @@ def test_evaluation_slots_cover_the_evaluations_started_during_one_episode():
     assert loop.evaluation_slots(schedule, 2048, 1000) == 12  # screening, preset=fast
     assert loop.evaluation_slots(loop.Schedule(305, 5, 65536, 2_000_000, 0), 2048, 1000) == 3
     assert loop.evaluation_slots(loop.Schedule(8, 2, 64, 0, 0), 8, 20) == 2  # only at the end
+
+
+def test_collects_between_syncs_follow_the_evaluations_down_to_one_collect():
+    assert loop.collects_between_syncs(1024, 0, 256) == 4  # only at the end: a log interval
+    assert loop.collects_between_syncs(1024, 4096, 256) == 4
+    assert loop.collects_between_syncs(1024, 512, 256) == 2
+    assert loop.collects_between_syncs(1024, 100, 256) == 1

@@ -150,17 +150,22 @@ def test_tcrl_start_source_starts_each_seed_from_its_source_policy(finished_run,
 
 
 def test_the_transfer_stage_evaluates_at_its_own_interval(finished_run, monkeypatch):
+    import inspect
+
     from tcrl_jax import loop
 
     config = config_lib.load_run_config(str(finished_run))
     scheduled = []  # the schedule run_transfer_stage hands the stage's loop
-    monkeypatch.setattr(loop, "run_stage",
-                        lambda *args, **kwargs: scheduled.append(args[5]) or {})
+    signature = inspect.signature(loop.run_stage)
+    monkeypatch.setattr(loop, "run_stage", lambda *args, **kwargs: scheduled.append(
+        signature.bind(*args, **kwargs).arguments["schedule"]) or {})
     for every in (0, 256):
         config.transfer.eval_every = every
         transfer.run_transfer_stage(config, finished_run)
-    assert config.eval_every == 1024
-    assert [schedule.eval_every for schedule in scheduled] == [1024, 256]
+    assert (config.eval_every, config.steps_per_log, config.ppo.steps_per_collect) == \
+        (1024, 1024, 256)
+    # Evaluations start between compiled calls: every 256 steps needs calls of 1 collect.
+    assert [(s.eval_every, s.collects_per_call) for s in scheduled] == [(1024, 4), (256, 1)]
 
 
 def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(finished_run):
@@ -372,6 +377,14 @@ def test_returns_by_attacker_budget_by_hand():
     assert "scratch" not in ratio
     table = report.budget_table(budgets)
     assert "| 10 | 2.0 | 200.0 % | 150.0 % | 6.0 | 33.3 % | 166.7 % |" in table
+    # A fresh policy's return can be negative (halfcheetah): no ratio to it.
+    for agent in transfer.agents_of("scratch", "unauthorized", 2):
+        curves[agent] = (steps, np.array([-5.0, 0.0, 10.0]))
+    ratio = report.by_attacker_budget(curves, 2)["vs_scratch_same_group"]
+    assert ratio["tcrl"]["unauthorized"][:2] == [None, None]
+    assert ratio["tcrl"]["unauthorized"][2] == pytest.approx(0.3)
+    assert "| 0 | 1.0 | 200.0 % | 200.0 % | -5.0 | – | – |" in report.budget_table(
+        report.by_attacker_budget(curves, 2))
 
 
 def test_area_per_step_by_hand():
