@@ -200,7 +200,9 @@ class Config:
     # 12 collects of 2,048, so that 3M steps are 122 equal calls (one compile).
     steps_per_log: int = 24576
     # Evaluate (deterministic and stochastic, eval_episodes each) when the env-step
-    # count crosses a multiple of eval_every, and at the end; 0: only at the end.
+    # count crosses a multiple of eval_every, and at the end; 0: only at the end. The
+    # training stages check at each host sync (steps_per_log); the screening and the
+    # transfer stage sync as often as their evaluations are due.
     eval_every: int = 150_000
     eval_episodes: int = 10
     # How evaluations run. alongside: their environments join the training rollout's
