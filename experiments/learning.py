@@ -218,11 +218,10 @@ def check_same_comparison(previous: dict, path: pathlib.Path, name: str,
     run_dir = pipeline_run.run_folder(name)
     if run_dir is None:
         return
-    # Both as this version reads them: a key newer than the saved run takes its default.
-    as_read = lambda c: json.loads(json.dumps(config_lib.to_dict(c)))  # noqa: E731 (lists)
-    saved = as_read(config_lib.from_dict(json.loads((run_dir / config_lib.RUN_CONFIG)
-                                                    .read_text())))
-    wanted = as_read(config)
+    # The saved run as this version reads it: a key newer than the run takes its default.
+    saved = config_lib.to_dict(config_lib.from_dict(json.loads(
+        (run_dir / config_lib.RUN_CONFIG).read_text())))
+    wanted = config_lib.to_dict(config)
     differing = sorted(k for k in wanted if k != "run_root" and saved.get(k) != wanted[k])
     if differing:
         raise SystemExit(f"error: {run_dir} was started with other {differing}; choose "
