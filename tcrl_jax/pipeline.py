@@ -234,10 +234,12 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
                           eval_groups=eval_groups)
 
 
-# Env steps per second of the paper-sized PPO on a 2-core CPU without an accelerator
-# (hopper, 64 envs: 5,865 in the vmapped part of
-# experiments/results/bench_throughput_hopper_cputest.json, working tree of 57805e9).
-CPU_ENV_STEPS_PER_S = 5000
+# Env steps per second of the paper-sized PPO (32 envs, Tianshou settings) on a 2-core CPU
+# without an accelerator, per robot: the robots' physics costs differ by 13x, so one rate
+# misjudges most of them (experiments/results/bench_throughput_<robot>_cpurate.json,
+# `--parts vmapped --runs 1 --calls 2`, commit 870b4f0, 2026-12-17; rounded down).
+CPU_ENV_STEPS_PER_S = {"inverted_double_pendulum": 15_000, "ant": 6_000, "hopper": 4_500,
+                       "humanoid": 3_800, "walker2d": 2_500, "halfcheetah": 1_100}
 
 
 def planned_env_steps(config: config_lib.Config) -> dict[str, int]:
@@ -270,10 +272,11 @@ def cpu_notice(config: config_lib.Config, stages: Sequence[str],
     if not left:
         return None
     steps = sum(planned[name] for name in left)
+    rate = CPU_ENV_STEPS_PER_S[config.env.name]
     which = "" if len(left) == len(planned) else f" in its unfinished stages ({', '.join(left)})"
     return (f"# no accelerator: preset={config.preset} runs {steps:,} env steps{which}, about "
-            f"{duration(steps / CPU_ENV_STEPS_PER_S)} on a 2-core CPU at "
-            f"~{CPU_ENV_STEPS_PER_S:,} env steps/s (a GPU runs many seeds and candidates at "
+            f"{duration(steps / rate)} on a 2-core CPU at ~{rate:,} env steps/s for "
+            f"{config.env.name} (a GPU runs many seeds and candidates at "
             "once). For a result in minutes: preset=smoke, or env=maze.")
 
 

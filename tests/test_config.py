@@ -9,6 +9,7 @@ import pytest
 
 from tcrl_jax import config as config_lib
 from tcrl_jax import train
+from tcrl_jax.envs import registry
 
 
 def test_overrides_land_on_typed_fields():
@@ -165,6 +166,12 @@ def test_eval_mode_auto_evaluates_alongside_only_on_one_accelerator(monkeypatch)
     assert not parse(["env=hopper"]).eval_alongside()
 
 
+def test_cpu_rates_cover_every_robot():
+    from tcrl_jax import pipeline
+
+    assert set(pipeline.CPU_ENV_STEPS_PER_S) == set(registry.ROBOTS)
+
+
 def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
     from tcrl_jax import loop, pipeline
 
@@ -174,6 +181,9 @@ def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
     planned = pipeline.planned_env_steps(config)
     fresh = pipeline.cpu_notice(config, names, tmp_path / "not-started")
     assert f"runs {sum(planned.values()):,} env steps, about" in fresh  # every stage
+    rate = pipeline.CPU_ENV_STEPS_PER_S["inverted_double_pendulum"]
+    assert f"{pipeline.duration(sum(planned.values()) / rate)} on a 2-core CPU at ~{rate:,} " \
+        "env steps/s for inverted_double_pendulum" in fresh
     for stage in ("source", "authorized"):
         (tmp_path / stage).mkdir()
         (tmp_path / stage / loop.SUMMARY).write_text("{}")
