@@ -151,6 +151,10 @@ def run_brax_seed(config: config_lib.Config, seed: int, env_steps: int, evals: i
         records.append({"env_steps": int(step), "wall_s": time.perf_counter() - start,
                         **{k: float(v) for k, v in metrics.items()
                            if k in ("eval/episode_reward", "training/sps")}})
+        # brax prints nothing itself: one line per evaluation shows where a seed is.
+        print(f"# brax seed {seed}: {int(step):,} env steps, "
+              f"return {records[-1].get('eval/episode_reward', float('nan')):.1f}, "
+              f"{records[-1]['wall_s']:.0f} s", flush=True)
 
     networks = functools.partial(brax_networks.make_ppo_networks,
                                  policy_hidden_layer_sizes=tuple(config.ppo.hidden),
