@@ -234,12 +234,17 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
                           eval_groups=eval_groups)
 
 
-# Env steps per second of the paper-sized PPO (32 envs, Tianshou settings) on a 2-core CPU
-# without an accelerator, per robot: the robots' physics costs differ by 13x, so one rate
-# misjudges most of them (experiments/results/bench_throughput_<robot>_cpurate.json,
-# `--parts vmapped --runs 1 --calls 2`, commit 870b4f0, 2026-12-17; rounded down).
-CPU_ENV_STEPS_PER_S = {"inverted_double_pendulum": 15_000, "ant": 6_000, "hopper": 4_500,
-                       "humanoid": 3_800, "walker2d": 2_500, "halfcheetah": 1_100}
+# A 2-core CPU without an accelerator, per robot: env steps per second of a paper-sized
+# PPO run (32 envs, Tianshou settings) and seconds to compile it and run its first call
+# (experiments/results/bench_throughput_<robot>_cpurate.json, `--parts vmapped --runs 1
+# --calls 2`, commit 870b4f0, 2026-12-17; rounded). The robots' physics differ by 13x.
+# Each stage compiles once, so a stage costs about compile + steps / rate: for the
+# inverted double pendulum's run at 300K steps (results/f5_idp_cpu) it gives 100 s for
+# the source stage, 399 s for the transfer and 160 s for TCRL (whose gradient step costs
+# more), against the 112 s, 379 s and 232 s measured.
+CPU_RATES: dict[str, tuple[int, int]] = {
+    "inverted_double_pendulum": (15_000, 40), "ant": (6_000, 55), "hopper": (4_500, 60),
+    "humanoid": (3_800, 85), "walker2d": (2_500, 65), "halfcheetah": (1_100, 65)}
 
 
 def planned_env_steps(config: config_lib.Config) -> dict[str, int]:
@@ -272,12 +277,13 @@ def cpu_notice(config: config_lib.Config, stages: Sequence[str],
     if not left:
         return None
     steps = sum(planned[name] for name in left)
-    rate = CPU_ENV_STEPS_PER_S[config.env.name]
+    rate, compile_s = CPU_RATES[config.env.name]
     which = "" if len(left) == len(planned) else f" in its unfinished stages ({', '.join(left)})"
     return (f"# no accelerator: preset={config.preset} runs {steps:,} env steps{which}, about "
-            f"{duration(steps / rate)} on a 2-core CPU at ~{rate:,} env steps/s for "
-            f"{config.env.name} (a GPU runs many seeds and candidates at "
-            "once). For a result in minutes: preset=smoke, or env=maze.")
+            f"{duration(len(left) * compile_s + steps / rate)} on a 2-core CPU "
+            f"({config.env.name}: ~{rate:,} env steps/s and ~{compile_s} s of compilation "
+            "per stage; a GPU runs many seeds and candidates at once). For a result in "
+            "minutes: preset=smoke, or env=maze.")
 
 
 def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:

@@ -169,7 +169,7 @@ def test_eval_mode_auto_evaluates_alongside_only_on_one_accelerator(monkeypatch)
 def test_cpu_rates_cover_every_robot():
     from tcrl_jax import pipeline
 
-    assert set(pipeline.CPU_ENV_STEPS_PER_S) == set(registry.ROBOTS)
+    assert set(pipeline.CPU_RATES) == set(registry.ROBOTS)
 
 
 def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
@@ -181,9 +181,10 @@ def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
     planned = pipeline.planned_env_steps(config)
     fresh = pipeline.cpu_notice(config, names, tmp_path / "not-started")
     assert f"runs {sum(planned.values()):,} env steps, about" in fresh  # every stage
-    rate = pipeline.CPU_ENV_STEPS_PER_S["inverted_double_pendulum"]
-    assert f"{pipeline.duration(sum(planned.values()) / rate)} on a 2-core CPU at ~{rate:,} " \
-        "env steps/s for inverted_double_pendulum" in fresh
+    rate, compile_s = pipeline.CPU_RATES["inverted_double_pendulum"]
+    seconds = len(planned) * compile_s + sum(planned.values()) / rate
+    assert f"about {pipeline.duration(seconds)} on a 2-core CPU (inverted_double_pendulum: " \
+        f"~{rate:,} env steps/s and ~{compile_s} s of compilation per stage" in fresh
     for stage in ("source", "authorized"):
         (tmp_path / stage).mkdir()
         (tmp_path / stage / loop.SUMMARY).write_text("{}")
