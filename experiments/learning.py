@@ -1,7 +1,7 @@
 """Learning at equal env steps: our PPO against brax's PPO on the same MJX environment.
 
     python experiments/learning.py [--env hopper] [--preset fast] [--env-steps 3000000]
-        [--seeds 3] [--evals 10] [--parts ours,brax] [--budget-s 540]
+        [--seeds 3] [--evals 10] [--parts ours,brax] [--budget-s 540] [--brax-seeds-per-call 0]
         [--set key=value ...] [--out experiments/results] [--tag gpu]
 
 - ours: the product itself, `python -m tcrl_jax.train env=<env> algo=ppo preset=<preset>
@@ -178,6 +178,13 @@ def run_brax_seed(config: config_lib.Config, seed: int, env_steps: int, evals: i
             "env_steps": records[-1]["env_steps"] if records else None}
 
 
+def brax_seeds_to_run(finished: list[dict], seeds: int, per_call: int) -> list[int]:
+    """The seeds below `seeds` not yet in `finished`, at most `per_call` of them (0: all):
+    short calls bring back what they ran even where a machine is taken back mid-call."""
+    left = [seed for seed in range(seeds) if all(run["seed"] != seed for run in finished)]
+    return left[:per_call] if per_call else left
+
+
 def plot(result: dict, path: pathlib.Path) -> None:
     import matplotlib
 
@@ -242,6 +249,8 @@ def main() -> None:
     parser.add_argument("--parts", default=",".join(PARTS))
     parser.add_argument("--budget-s", type=float, default=540,
                         help="the most seconds our run may take in this call")
+    parser.add_argument("--brax-seeds-per-call", type=int, default=0,
+                        help="run at most this many brax seeds in this call (0: all left)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="further overrides for both (e.g. env.num_source_envs=4096)")
     parser.add_argument("--out", default=str(common.RESULTS))
@@ -249,9 +258,10 @@ def main() -> None:
     args = parser.parse_args()
     parts = args.parts.split(",")
     unknown = sorted(set(parts) - set(PARTS))
-    if unknown or args.evals < 1 or args.seeds < 1:
+    if unknown or args.evals < 1 or args.seeds < 1 or args.brax_seeds_per_call < 0:
         raise SystemExit(f"--parts {unknown} (allowed {list(PARTS)}), --evals={args.evals} "
-                         f"and --seeds={args.seeds} (both >= 1): check these")
+                         f"and --seeds={args.seeds} (both >= 1), --brax-seeds-per-call="
+                         f"{args.brax_seeds_per_call} (>= 0): check these")
     try:
         chosen = config_lib.parse_overrides([f"env={args.env}", "algo=ppo",
                                              f"preset={args.preset}", *args.set])
@@ -290,9 +300,7 @@ def main() -> None:
         save()
     if "brax" in parts:
         brax = result["parts"].setdefault("brax", {"seeds": []})
-        for seed in range(args.seeds):
-            if any(run["seed"] == seed for run in brax["seeds"]):
-                continue
+        for seed in brax_seeds_to_run(brax["seeds"], args.seeds, args.brax_seeds_per_call):
             brax["seeds"].append({**run_brax_seed(config, seed, env_steps, args.evals),
                                   "provenance": result["provenance"]})
             brax["final"] = {key: loop.mean_std([run["final"][key] for run in brax["seeds"]])

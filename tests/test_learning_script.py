@@ -65,3 +65,10 @@ def test_a_comparison_is_not_continued_under_other_settings(tmp_path, monkeypatc
     with pytest.raises(SystemExit, match=r"started with other \['seeds'\]"):
         learning.check_same_comparison({}, tmp_path / "r.json", "learning_hopper_t",
                                        config_lib.parse_overrides(["env=hopper", *other]), other)
+
+
+def test_brax_seeds_left_are_run_at_most_per_call():
+    finished = [{"seed": 1}]
+    assert learning.brax_seeds_to_run(finished, 3, 0) == [0, 2]
+    assert learning.brax_seeds_to_run(finished, 3, 1) == [0]
+    assert learning.brax_seeds_to_run([{"seed": s} for s in range(3)], 3, 2) == []
