@@ -2,7 +2,7 @@
 
     python experiments/learning.py [--env hopper] [--preset fast] [--env-steps 3000000]
         [--seeds 3] [--evals 10] [--parts ours,brax] [--budget-s 540] [--brax-seeds-per-call 0]
-        [--set key=value ...] [--out experiments/results] [--tag gpu]
+        [--brax-reward-scaling 1.0] [--set key=value ...] [--out experiments/results] [--tag gpu]
 
 - ours: the product itself, `python -m tcrl_jax.train env=<env> algo=ppo preset=<preset>
   seeds=<seeds> ppo.total_env_steps=<env steps> eval_every=<env steps / evals>` (the
@@ -11,8 +11,10 @@
   (experiments/runs/learning_<env>_<tag>/, git-ignored).
 - brax: `brax.training.agents.ppo.train`, one seed after another, on the same robot,
   number of environments and env steps, with our configuration's settings wherever
-  brax has the same knob (`brax_settings`); a seed already in the results file is not
-  run again, so a call stopped at its limit keeps the seeds it finished.
+  brax has the same knob (`brax_settings`), and brax's constant reward factor from
+  `--brax-reward-scaling` (ours scales rewards by a running statistic instead); a seed
+  already in the results file is not run again, so a call stopped at its limit keeps
+  the seeds it finished.
 `--env-steps` is rounded up to whole collects between the `--evals` evaluations, so that
 both run the same steps (`equal_budget`). Both are evaluated the same way at the end:
 `evaluation.evaluate` (one episode in each of 2 x eval_episodes environments of the
@@ -54,7 +56,8 @@ PARTS = ("ours", "brax")
 UNMATCHED = {
     "learning rate": "ours decays linearly to 0 (ppo.anneal_lr); brax's is constant",
     "reward scaling": "ours divides by a running std of the discounted return "
-                      "(ppo.scale_rewards); brax multiplies by a constant (1.0)",
+                      "(ppo.scale_rewards); brax multiplies by a constant "
+                      "(brax_settings.reward_scaling, --brax-reward-scaling)",
     "advantages": "ours recomputes GAE with the current critic before each epoch "
                   "(ppo.recompute_advantages); brax computes them once per batch",
     "policy distribution": "ours: a Gaussian with a state-independent log-std, the sample "
@@ -66,10 +69,12 @@ UNMATCHED = {
 }
 
 
-def brax_settings(ppo: PPOConfig, num_envs: int) -> dict:
+def brax_settings(ppo: PPOConfig, num_envs: int, reward_scaling: float = 1.0) -> dict:
     """brax `ppo.train` keyword arguments with `ppo`'s batch and update settings: each
     brax training step collects one `steps_per_collect`-transition batch from
-    `num_envs` environments and makes `epochs` passes of the same minibatches."""
+    `num_envs` environments and makes `epochs` passes of the same minibatches.
+    `reward_scaling` is brax's constant reward factor (its default 1.0), the one knob
+    with no counterpart in ours, which scales by a running statistic instead."""
     unroll = ppo.steps_per_collect // num_envs
     minibatches = ppo.steps_per_collect // ppo.minibatch_size
     if num_envs % minibatches:
@@ -82,7 +87,8 @@ def brax_settings(ppo: PPOConfig, num_envs: int) -> dict:
             "gae_lambda": ppo.gae_lambda, "clipping_epsilon": ppo.clip_eps,
             "max_grad_norm": ppo.max_grad_norm, "vf_loss_coefficient": ppo.vf_coef,
             "normalize_advantage": ppo.normalize_advantages,
-            "normalize_observations": ppo.normalize_observations}
+            "normalize_observations": ppo.normalize_observations,
+            "reward_scaling": reward_scaling}
 
 
 def equal_budget(requested: int, steps_per_collect: int, evals: int) -> tuple[int, int]:
@@ -138,8 +144,10 @@ def run_ours(config: config_lib.Config, overrides: list[str], name: str,
                       "eval_return_deterministic": [curve[s] for s in sorted(curve)]}}
 
 
-def run_brax_seed(config: config_lib.Config, seed: int, env_steps: int, evals: int) -> dict:
-    """One brax PPO run: its own evaluation curve, then ours of its final policy."""
+def run_brax_seed(config: config_lib.Config, settings: dict, seed: int, env_steps: int,
+                  evals: int) -> dict:
+    """One brax PPO run with `settings` (`brax_settings`): its own evaluation curve, then
+    ours of its final policy."""
     import flax.linen as nn
     from brax.training.agents.ppo import networks as brax_networks
     from brax.training.agents.ppo import train as brax_ppo
@@ -166,7 +174,7 @@ def run_brax_seed(config: config_lib.Config, seed: int, env_steps: int, evals: i
         registry.get_robot(config.env.name).episode_length,
         num_evals=evals + 1, num_eval_envs=config.eval_episodes, deterministic_eval=True,
         network_factory=networks, progress_fn=progress, seed=seed,
-        **brax_settings(config.ppo, config.env.num_source_envs))
+        **settings)
     wall_s = time.perf_counter() - start
 
     def act(policy_params, deterministic):
@@ -220,12 +228,18 @@ def plot(result: dict, path: pathlib.Path) -> None:
 
 
 def check_same_comparison(previous: dict, path: pathlib.Path, name: str,
-                          config: config_lib.Config, overrides: list[str]) -> None:
+                          config: config_lib.Config, overrides: list[str],
+                          settings: dict) -> None:
     """Refuse to continue a comparison (its results file, our run folder) under other
     settings: brax seeds and our resumed run would otherwise mix two budgets."""
     if previous and previous.get("overrides") != overrides:
         raise SystemExit(f"error: {path} holds a comparison with {previous.get('overrides')}, "
                          f"not {overrides}; choose another --tag or --out")
+    # Files from before `reward_scaling` was recorded ran with brax's default, 1.0.
+    saved_settings = {"reward_scaling": 1.0, **previous.get("brax_settings", settings)}
+    if previous.get("parts", {}).get("brax") and saved_settings != settings:
+        raise SystemExit(f"error: {path} holds brax seeds run with {saved_settings}, not "
+                         f"{settings}; choose another --tag or --out")
     run_dir = pipeline_run.run_folder(name)
     if run_dir is None:
         return
@@ -251,6 +265,8 @@ def main() -> None:
                         help="the most seconds our run may take in this call")
     parser.add_argument("--brax-seeds-per-call", type=int, default=0,
                         help="run at most this many brax seeds in this call (0: all left)")
+    parser.add_argument("--brax-reward-scaling", type=float, default=1.0,
+                        help="brax's constant reward factor (brax's default 1.0)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="further overrides for both (e.g. env.num_source_envs=4096)")
     parser.add_argument("--out", default=str(common.RESULTS))
@@ -270,7 +286,8 @@ def main() -> None:
         overrides = ["algo=ppo", f"preset={args.preset}", f"seeds={args.seeds}",
                      f"ppo.total_env_steps={env_steps}", f"eval_every={eval_every}", *args.set]
         config = config_lib.parse_overrides([f"env={args.env}", *overrides])
-        brax_settings(config.ppo, config.env.num_source_envs)
+        settings = brax_settings(config.ppo, config.env.num_source_envs,
+                                 args.brax_reward_scaling)
     except (config_lib.ConfigError, ValueError) as error:
         raise SystemExit(f"error: {error}")
     if env_steps != args.env_steps:
@@ -281,12 +298,12 @@ def main() -> None:
     out = pathlib.Path(args.out)
     path = out / f"{name}.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
-    check_same_comparison(previous, path, name, config, overrides)
+    check_same_comparison(previous, path, name, config, overrides, settings)
     result = {"provenance": common.provenance(), "env": args.env, "preset": args.preset,
               "num_envs": config.env.num_source_envs, "env_steps": env_steps,
               "env_steps_requested": args.env_steps,
               "overrides": overrides, "config": config_lib.to_dict(config),
-              "brax_settings": brax_settings(config.ppo, config.env.num_source_envs),
+              "brax_settings": settings,
               "unmatched": UNMATCHED, "parts": previous.get("parts", {})}
 
     def save() -> None:
@@ -301,7 +318,8 @@ def main() -> None:
     if "brax" in parts:
         brax = result["parts"].setdefault("brax", {"seeds": []})
         for seed in brax_seeds_to_run(brax["seeds"], args.seeds, args.brax_seeds_per_call):
-            brax["seeds"].append({**run_brax_seed(config, seed, env_steps, args.evals),
+            brax["seeds"].append({**run_brax_seed(config, settings, seed, env_steps,
+                                                  args.evals),
                                   "provenance": result["provenance"]})
             brax["final"] = {key: loop.mean_std([run["final"][key] for run in brax["seeds"]])
                              for key in evaluation.EVAL_KEYS[:2]}

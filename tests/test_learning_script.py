@@ -25,6 +25,7 @@ def test_brax_collects_and_updates_as_our_preset_does(preset):
     assert settings["num_updates_per_batch"] == ppo.epochs
     assert (settings["learning_rate"], settings["discounting"], settings["clipping_epsilon"]) \
         == (ppo.learning_rate, ppo.gamma, ppo.clip_eps)
+    assert settings["reward_scaling"] == 1.0  # brax's default unless asked otherwise
 
 
 def test_a_minibatch_count_brax_cannot_form_is_refused():
@@ -56,15 +57,28 @@ def test_a_comparison_is_not_continued_under_other_settings(tmp_path, monkeypatc
     raw = config_lib.to_dict(saved)
     del raw["transfer"]["eval_every"]  # saved by a version before that key: its default
     (run_dir / "config.json").write_text(json.dumps(raw))
+    settings = learning.brax_settings(config.ppo, config.env.num_source_envs)
     learning.check_same_comparison({"overrides": chosen}, tmp_path / "r.json",
-                                   "learning_hopper_t", config, chosen)  # the same: accepted
+                                   "learning_hopper_t", config, chosen, settings)  # accepted
     other = ["algo=ppo", "preset=smoke", "seeds=3", "ppo.total_env_steps=2048"]
     with pytest.raises(SystemExit, match="holds a comparison with"):
         learning.check_same_comparison({"overrides": chosen}, tmp_path / "r.json",
-                                       "learning_hopper_t", config, other)
+                                       "learning_hopper_t", config, other, settings)
     with pytest.raises(SystemExit, match=r"started with other \['seeds'\]"):
         learning.check_same_comparison({}, tmp_path / "r.json", "learning_hopper_t",
-                                       config_lib.parse_overrides(["env=hopper", *other]), other)
+                                       config_lib.parse_overrides(["env=hopper", *other]), other,
+                                       settings)
+    # brax seeds run with another reward factor are not mixed with new ones; a file
+    # from before the factor was recorded ran with brax's default and continues.
+    old_settings = {k: v for k, v in settings.items() if k != "reward_scaling"}
+    with_brax = {"overrides": chosen, "brax_settings": old_settings,
+                 "parts": {"brax": {"seeds": [{"seed": 0}]}}}
+    learning.check_same_comparison(with_brax, tmp_path / "r.json", "learning_hopper_t",
+                                   config, chosen, settings)
+    scaled = learning.brax_settings(config.ppo, config.env.num_source_envs, reward_scaling=0.1)
+    with pytest.raises(SystemExit, match="holds brax seeds run with"):
+        learning.check_same_comparison(with_brax, tmp_path / "r.json", "learning_hopper_t",
+                                       config, chosen, scaled)
 
 
 def test_brax_seeds_left_are_run_at_most_per_call():
