@@ -215,7 +215,9 @@ def plot(result: dict, path: pathlib.Path) -> None:
         length = min(len(p) for p in points)
         steps = np.asarray([p[0] for p in points[0][:length]])
         values = np.asarray([[p[1] for p in run[:length]] for run in points])
-        ax.plot(steps, values.mean(0), "s-", label=f"brax PPO ({len(runs)} seeds)")
+        scaling = result["brax_settings"].get("reward_scaling", 1.0)
+        scaled = f", reward × {scaling:g}" if scaling != 1.0 else ""
+        ax.plot(steps, values.mean(0), "s-", label=f"brax PPO ({len(runs)} seeds{scaled})")
         ax.fill_between(steps, values.mean(0) - values.std(0), values.mean(0) + values.std(0),
                         alpha=0.2)
     ax.set(xlabel="env steps", ylabel="deterministic evaluation return",
