@@ -86,3 +86,13 @@ def test_brax_seeds_left_are_run_at_most_per_call():
     assert learning.brax_seeds_to_run(finished, 3, 0) == [0, 2]
     assert learning.brax_seeds_to_run(finished, 3, 1) == [0]
     assert learning.brax_seeds_to_run([{"seed": s} for s in range(3)], 3, 2) == []
+
+
+@pytest.mark.parametrize("flag, value", [("--brax-reward-scaling", "0"),
+                                         ("--brax-reward-scaling", "nan"),
+                                         ("--seeds", "0")])
+def test_bad_arguments_are_refused_before_anything_runs(monkeypatch, tmp_path, flag, value):
+    monkeypatch.setattr(sys, "argv", ["learning.py", flag, value, "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match=f"{flag}={value}"):
+        learning.main()
+    assert not any(tmp_path.iterdir())
