@@ -69,12 +69,18 @@ UNMATCHED = {
 }
 
 
-def brax_settings(ppo: PPOConfig, num_envs: int, reward_scaling: float = 1.0) -> dict:
+# brax's own default reward factor; results files from before the factor was recorded
+# ran with it (`recorded_brax_settings`).
+BRAX_REWARD_SCALING = 1.0
+
+
+def brax_settings(ppo: PPOConfig, num_envs: int,
+                  reward_scaling: float = BRAX_REWARD_SCALING) -> dict:
     """brax `ppo.train` keyword arguments with `ppo`'s batch and update settings: each
     brax training step collects one `steps_per_collect`-transition batch from
     `num_envs` environments and makes `epochs` passes of the same minibatches.
-    `reward_scaling` is brax's constant reward factor (its default 1.0), the one knob
-    with no counterpart in ours, which scales by a running statistic instead."""
+    `reward_scaling` is brax's constant reward factor, the one knob with no
+    counterpart in ours, which scales by a running statistic instead."""
     unroll = ppo.steps_per_collect // num_envs
     minibatches = ppo.steps_per_collect // ppo.minibatch_size
     if num_envs % minibatches:
@@ -89,6 +95,12 @@ def brax_settings(ppo: PPOConfig, num_envs: int, reward_scaling: float = 1.0) ->
             "normalize_advantage": ppo.normalize_advantages,
             "normalize_observations": ppo.normalize_observations,
             "reward_scaling": reward_scaling}
+
+
+def recorded_brax_settings(result: dict) -> dict:
+    """The brax settings a results file records, with brax's default reward factor
+    where the file predates recording it."""
+    return {"reward_scaling": BRAX_REWARD_SCALING, **result["brax_settings"]}
 
 
 def equal_budget(requested: int, steps_per_collect: int, evals: int) -> tuple[int, int]:
@@ -215,8 +227,8 @@ def plot(result: dict, path: pathlib.Path) -> None:
         length = min(len(p) for p in points)
         steps = np.asarray([p[0] for p in points[0][:length]])
         values = np.asarray([[p[1] for p in run[:length]] for run in points])
-        scaling = result["brax_settings"].get("reward_scaling", 1.0)
-        scaled = f", reward × {scaling:g}" if scaling != 1.0 else ""
+        scaling = recorded_brax_settings(result)["reward_scaling"]
+        scaled = f", reward × {scaling:g}" if scaling != BRAX_REWARD_SCALING else ""
         ax.plot(steps, values.mean(0), "s-", label=f"brax PPO ({len(runs)} seeds{scaled})")
         ax.fill_between(steps, values.mean(0) - values.std(0), values.mean(0) + values.std(0),
                         alpha=0.2)
@@ -237,11 +249,10 @@ def check_same_comparison(previous: dict, path: pathlib.Path, name: str,
     if previous and previous.get("overrides") != overrides:
         raise SystemExit(f"error: {path} holds a comparison with {previous.get('overrides')}, "
                          f"not {overrides}; choose another --tag or --out")
-    # Files from before `reward_scaling` was recorded ran with brax's default, 1.0.
-    saved_settings = {"reward_scaling": 1.0, **previous.get("brax_settings", settings)}
-    if previous.get("parts", {}).get("brax") and saved_settings != settings:
-        raise SystemExit(f"error: {path} holds brax seeds run with {saved_settings}, not "
-                         f"{settings}; choose another --tag or --out")
+    if previous.get("parts", {}).get("brax") and recorded_brax_settings(previous) != settings:
+        raise SystemExit(f"error: {path} holds brax seeds run with "
+                         f"{recorded_brax_settings(previous)}, not {settings}; choose "
+                         f"another --tag or --out")
     run_dir = pipeline_run.run_folder(name)
     if run_dir is None:
         return
@@ -267,7 +278,7 @@ def main() -> None:
                         help="the most seconds our run may take in this call")
     parser.add_argument("--brax-seeds-per-call", type=int, default=0,
                         help="run at most this many brax seeds in this call (0: all left)")
-    parser.add_argument("--brax-reward-scaling", type=float, default=1.0,
+    parser.add_argument("--brax-reward-scaling", type=float, default=BRAX_REWARD_SCALING,
                         help="brax's constant reward factor (brax's default 1.0)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="further overrides for both (e.g. env.num_source_envs=4096)")
