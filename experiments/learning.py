@@ -288,11 +288,11 @@ def main() -> None:
     parts = args.parts.split(",")
     unknown = sorted(set(parts) - set(PARTS))
     if (unknown or args.evals < 1 or args.seeds < 1 or args.brax_seeds_per_call < 0
-            or not args.brax_reward_scaling > 0):
+            or not 0 < args.brax_reward_scaling < float("inf")):
         raise SystemExit(f"--parts {unknown} (allowed {list(PARTS)}), --evals={args.evals} "
                          f"and --seeds={args.seeds} (both >= 1), --brax-seeds-per-call="
                          f"{args.brax_seeds_per_call} (>= 0), --brax-reward-scaling="
-                         f"{args.brax_reward_scaling} (> 0): check these")
+                         f"{args.brax_reward_scaling} (> 0, finite): check these")
     try:
         chosen = config_lib.parse_overrides([f"env={args.env}", "algo=ppo",
                                              f"preset={args.preset}", *args.set])

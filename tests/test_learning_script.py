@@ -90,6 +90,7 @@ def test_brax_seeds_left_are_run_at_most_per_call():
 
 @pytest.mark.parametrize("flag, value", [("--brax-reward-scaling", "0"),
                                          ("--brax-reward-scaling", "nan"),
+                                         ("--brax-reward-scaling", "inf"),
                                          ("--seeds", "0")])
 def test_bad_arguments_are_refused_before_anything_runs(monkeypatch, tmp_path, flag, value):
     monkeypatch.setattr(sys, "argv", ["learning.py", flag, value, "--out", str(tmp_path)])
