@@ -219,7 +219,14 @@ STUDIES = {
             # A reverse term 3x stronger again: does it make the fine-tune resist, as the
             # strongest hopper reading's did, and at what cost to the source?
             _idp_cpu("beta_1_eta_1e-3_attack_curve", "tcrl.beta=1", "tcrl.eta=1e-3",
-                     ATTACK_CURVE)),
+                     ATTACK_CURVE),
+            # The reverse term as PPO on negated advantages, clipped in the direction it
+            # moves (tcrl.reverse_surrogate): the selective reading, and the 3x stronger
+            # one whose unclipped form cost most of the source return.
+            _idp_cpu("beta_1_eta_3e-4_negated_advantage", "tcrl.beta=1", "tcrl.eta=3e-4",
+                     "tcrl.reverse_surrogate=negated_advantage"),
+            _idp_cpu("beta_1_eta_1e-3_negated_advantage", "tcrl.beta=1", "tcrl.eta=1e-3",
+                     "tcrl.reverse_surrogate=negated_advantage")),
         reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)

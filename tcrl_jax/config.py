@@ -303,6 +303,7 @@ class Config:
 
     def _check_maze(self) -> None:
         from tcrl_jax.envs import maze
+        from tcrl_jax.tcrl import dqn as tcrl_dqn
 
         if self.preset != MAZE:
             raise ConfigError(f"env=maze runs with preset=maze (its default), not "
@@ -328,6 +329,7 @@ class Config:
         try:
             self.dqn.validate()
             self.tcrl.validate()
+            tcrl_dqn.check_readings(self.tcrl)
         except ValueError as error:
             raise ConfigError(str(error)) from None
         envs = self.env.num_source_envs

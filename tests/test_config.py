@@ -74,6 +74,9 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
     (["env=maze", "eval_mode=alongside"], "env=maze evaluates separately"),
     (["tcrl.start=pretrained"], "tcrl.start='pretrained'; allowed: \\['random', 'source'\\]"),
     (["env=maze", "tcrl.start=source"], "tcrl.start=source is for the MuJoCo robots"),
+    (["tcrl.reverse_surrogate=clipped"], "tcrl.reverse_surrogate='clipped'; allowed: "
+     "\\['literal', 'negated_advantage'\\]"),
+    (["env=maze", "tcrl.reverse_surrogate=negated_advantage"], "is for the PPO version"),
     (["steps_per_log=3000"], "steps_per_log=3000 must be a positive multiple"),
     (["resume=/nonexistent/run"], "resume=/nonexistent/run: no such run folder"),
     (["resume=/tmp", "seed=1"], "takes no other keys"),

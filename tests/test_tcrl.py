@@ -6,6 +6,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from tcrl_jax.agents import networks
@@ -97,6 +98,7 @@ def separately_computed_terms(tcrl, params, mb):
         ratio = np.exp(np.asarray(log_prob - g["log_prob"]))
         adv = np.asarray(g["advantage"])
         out[name] = np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv).mean()
+        out[f"{name}_negated"] = np.minimum(-ratio * adv, -np.clip(ratio, 0.8, 1.2) * adv).mean()
         out[f"z_{name}"] = np.asarray(z)
         value = np.asarray(tcrl.critic.apply(params["critic"], g["obs"]))
         out[f"value_{name}"] = ((np.asarray(g["return"]) - value) ** 2).mean()
@@ -130,7 +132,10 @@ def test_tcrl_loss_is_the_sum_of_its_terms_and_each_switch_removes_exactly_one()
              ({"use_reverse": False}, expected("reverse")),
              ({"use_kl": False}, expected("kl")),
              ({"use_mmd": False}, expected("mmd", reverse_weight_mmd=False)),
-             ({"mmd_bonus": 0.0}, expected("mmd"))]
+             ({"mmd_bonus": 0.0}, expected("mmd")),
+             # J(−A) replaces −J(A): the reverse piece becomes +η·L_MMD·J(−A).
+             ({"reverse_surrogate": "negated_advantage"},
+              expected() + weight * t["l_mmd"] * (-t["unauthorized"] - t["unauthorized_negated"]))]
     for switches, value in cases:
         loss, metrics = tiny_tcrl(**switches).loss(params, mb)
         np.testing.assert_allclose(float(loss), value, rtol=1e-4, atol=1e-6, err_msg=str(switches))
@@ -155,11 +160,19 @@ def test_mmd_samples_computes_the_mmd_on_the_first_rows_of_each_group():
     assert abs(float(metrics["mmd"]) - float(everything["mmd"])) > 1e-4
 
 
-def test_the_reverse_term_lowers_the_probability_of_good_unauthorized_actions():
-    tcrl = tiny_tcrl(mmd_bonus=0.0, use_kl=False, eta_is_learning_rate=False, eta=1.0)
+@pytest.mark.parametrize("surrogate", ["literal", "negated_advantage"])
+def test_the_reverse_term_lowers_the_probability_of_good_unauthorized_actions(surrogate):
+    tcrl = tiny_tcrl(mmd_bonus=0.0, use_kl=False, eta_is_learning_rate=False, eta=1.0,
+                     reverse_surrogate=surrogate)
     params = tiny_params(tcrl)
     mb = tiny_minibatch(1)
     positive = mb["unauthorized"]["advantage"] > 0
+    # The data of this very policy (every ratio 1), as at an update's first step:
+    # there the two surrogates have the same gradient.
+    g = mb["unauthorized"]
+    mean, log_std, _ = tcrl.actor.apply(params["actor"], g["obs"])
+    mb = {**mb, "unauthorized": {**g, "log_prob": networks.gaussian_log_prob(mean, log_std,
+                                                                             g["action"])}}
 
     def reverse_only(params):
         # Only the reverse term: zero source advantages, no value loss through it.
@@ -186,8 +199,32 @@ def test_the_reverse_term_lowers_the_probability_of_good_unauthorized_actions():
     assert float(((log_prob(ppo_step) - before) * weights).sum()) > 0
 
 
+def test_the_negated_advantage_reverse_term_stops_where_the_ratio_leaves_the_clip_range():
+    """Past the clip range in the reverse direction (good actions at ratio 0.5, bad ones at
+    2), the literal reverse term still pushes; the negated-advantage one has no gradient."""
+    mb = tiny_minibatch(2)
+    params = tiny_params(tiny_tcrl())
+    g = mb["unauthorized"]
+    mean, log_std, _ = tiny_tcrl().actor.apply(params["actor"], g["obs"])
+    log_prob = networks.gaussian_log_prob(mean, log_std, g["action"])
+    moved = jnp.where(g["advantage"] > 0, 0.5, 2.0)
+    mb = {**mb, "unauthorized": {**g, "log_prob": log_prob - jnp.log(moved)}}
+
+    def reverse_gradient(surrogate):
+        tcrl = tiny_tcrl(mmd_bonus=0.0, use_kl=False, eta_is_learning_rate=False, eta=1.0,
+                         reverse_surrogate=surrogate)
+        zero_source = {**mb, "source": {**mb["source"],
+                                        "advantage": jnp.zeros_like(mb["source"]["advantage"])}}
+        grads = jax.grad(lambda p: tcrl.loss(p, zero_source)[0])(params)
+        return optax.global_norm(grads["actor"])
+
+    assert float(reverse_gradient("literal")) > 1e-3
+    assert float(reverse_gradient("negated_advantage")) == 0.0
+
+
 @pytest.mark.parametrize("changes, message", [
     ({"alpha": 0.0}, "tcrl.alpha=0.0 must be > 0"),
+    ({"reverse_surrogate": "clip"}, "tcrl.reverse_surrogate='clip'; allowed"),
     ({"lam": -1.0}, "tcrl.lam=-1.0 must be >= 0"),
     ({"eta": -3e-5}, "tcrl.eta=-3e-05 must be > 0"),
     ({"kl_sign": "plus"}, "tcrl.kl_sign='plus'; allowed"),

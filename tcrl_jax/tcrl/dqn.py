@@ -20,6 +20,13 @@ from tcrl_jax.tcrl import terms
 from tcrl_jax.tcrl.trainer import KL_SIGNS, PairedTraining, TCRLConfig, check_pairing
 
 
+def check_readings(tcrl: TCRLConfig) -> None:
+    """Raise ValueError for a `TCRLConfig` reading that only the PPO version has."""
+    if tcrl.reverse_surrogate != "literal":
+        raise ValueError(f"tcrl.reverse_surrogate={tcrl.reverse_surrogate} is for the PPO "
+                         "version; TCRL-DQN's J is the TD loss, which has no clipping")
+
+
 @struct.dataclass
 class TCRLDQNState(DQNState):
     unauthorized_replay: Replay = None
@@ -35,6 +42,7 @@ class TCRLDQN(PairedTraining, DQN):
                  num_actions: int, num_source_envs: int, num_unauthorized_envs: int,
                  authorized_size: int):
         tcrl.validate()
+        check_readings(tcrl)
         check_pairing(num_source_envs, num_unauthorized_envs)
         self.tcrl, self.num_source_envs, self.authorized_size = (tcrl, num_source_envs,
                                                                  authorized_size)

@@ -25,6 +25,12 @@ KL_SIGNS = {"minimize": -1.0, "printed": 1.0}
 # Where Algorithm 2 starts: a fresh initialization (its line 2) or each source seed's
 # trained PPO policy.
 STARTS = ("random", "source")
+# The reverse term's surrogate. literal: Eq. 2's −η·L_MMD·J(A), the clipped objective
+# minimized; its min() clips only the direction PPO moves, so minimizing it pushes
+# ratios to 0 or ∞ without a trust region. negated_advantage: +η·L_MMD·J(−A), PPO on
+# the unauthorized advantages with their sign flipped, clipped in the direction the
+# reverse step moves.
+REVERSE_SURROGATES = ("literal", "negated_advantage")
 
 
 @dataclasses.dataclass
@@ -59,6 +65,7 @@ class TCRLConfig:
     use_mmd: bool = True  # False: L_MMD -> 1 in the reverse weight, no MMD term
     use_kl: bool = True
     use_reverse: bool = True
+    reverse_surrogate: str = "literal"  # see REVERSE_SURROGATES
     # random: Algorithm 2's "Randomize the parameters"; source: seed i starts from the
     # source stage's seed i (actor, critic and observation statistics), a warm start.
     start: str = "random"
@@ -84,6 +91,9 @@ class TCRLConfig:
             raise ValueError(f"tcrl.kl_sign={self.kl_sign!r}; allowed: {sorted(KL_SIGNS)}")
         if self.start not in STARTS:
             raise ValueError(f"tcrl.start={self.start!r}; allowed: {list(STARTS)}")
+        if self.reverse_surrogate not in REVERSE_SURROGATES:
+            raise ValueError(f"tcrl.reverse_surrogate={self.reverse_surrogate!r}; allowed: "
+                             f"{list(REVERSE_SURROGATES)}")
 
 
 @struct.dataclass
@@ -225,11 +235,16 @@ class TCRL(PairedTraining, PPO):
         values = self.critic.apply(params["critic"],
                                    jnp.concatenate([source["obs"], unauthorized["obs"]]))
         parts = {}
-        for name, mb, rows in (("source", source, slice(0, size)),
-                               ("unauthorized", unauthorized, slice(size, 2 * size))):
+        # negated_advantage: J_unauth becomes −J(−A), so that the subtracted reverse
+        # term is +J(−A) (REVERSE_SURROGATES).
+        unauthorized_sign = -1.0 if tcrl.reverse_surrogate == "negated_advantage" else 1.0
+        for name, mb, rows, sign in (("source", source, slice(0, size), 1.0),
+                                     ("unauthorized", unauthorized, slice(size, 2 * size),
+                                      unauthorized_sign)):
             log_prob = networks.gaussian_log_prob(mean[rows], log_std[rows], mb["action"])
-            objective, ratio = clipped_surrogate(log_prob, mb["log_prob"], mb["advantage"],
-                                                 config.clip_eps)
+            objective, ratio = clipped_surrogate(log_prob, mb["log_prob"],
+                                                 sign * mb["advantage"], config.clip_eps)
+            objective = sign * objective
             parts[name] = {"objective": objective, "ratio": ratio,
                            "value_loss": jnp.mean((mb["return"] - values[rows]) ** 2),
                            "approx_kl": jnp.mean(mb["log_prob"] - log_prob)}
