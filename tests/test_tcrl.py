@@ -6,7 +6,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from tcrl_jax.agents import networks
@@ -216,10 +215,10 @@ def test_the_negated_advantage_reverse_term_stops_where_the_ratio_leaves_the_cli
         zero_source = {**mb, "source": {**mb["source"],
                                         "advantage": jnp.zeros_like(mb["source"]["advantage"])}}
         grads = jax.grad(lambda p: tcrl.loss(p, zero_source)[0])(params)
-        return optax.global_norm(grads["actor"])
+        return sum(float(jnp.sum(g ** 2)) for g in jax.tree.leaves(grads["actor"]))
 
-    assert float(reverse_gradient("literal")) > 1e-3
-    assert float(reverse_gradient("negated_advantage")) == 0.0
+    assert reverse_gradient("literal") > 1e-6
+    assert reverse_gradient("negated_advantage") == 0.0
 
 
 @pytest.mark.parametrize("changes, message", [
