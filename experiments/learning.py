@@ -249,10 +249,11 @@ def check_same_comparison(previous: dict, path: pathlib.Path, name: str,
     if previous and previous.get("overrides") != overrides:
         raise SystemExit(f"error: {path} holds a comparison with {previous.get('overrides')}, "
                          f"not {overrides}; choose another --tag or --out")
-    if previous.get("parts", {}).get("brax") and recorded_brax_settings(previous) != settings:
-        raise SystemExit(f"error: {path} holds brax seeds run with "
-                         f"{recorded_brax_settings(previous)}, not {settings}; choose "
-                         f"another --tag or --out")
+    if previous.get("parts", {}).get("brax"):
+        recorded = recorded_brax_settings(previous)
+        if recorded != settings:
+            raise SystemExit(f"error: {path} holds brax seeds run with {recorded}, not "
+                             f"{settings}; choose another --tag or --out")
     run_dir = pipeline_run.run_folder(name)
     if run_dir is None:
         return
