@@ -148,6 +148,7 @@ IDP_CPU = Run("f5_idp_cpu", "inverted_double_pendulum",
 
 # The transfer stage evaluated at every log interval.
 ATTACK_CURVE = f"transfer.eval_every={config_lib.Config().steps_per_log}"
+FRESH_CRITIC = "transfer.attacker_critic=fresh"
 
 
 def _idp_cpu(label: str, *overrides: str) -> Run:
@@ -226,7 +227,13 @@ STUDIES = {
             _idp_cpu("beta_1_eta_3e-4_negated_advantage", "tcrl.beta=1", "tcrl.eta=3e-4",
                      "tcrl.reverse_surrogate=negated_advantage"),
             _idp_cpu("beta_1_eta_1e-3_negated_advantage", "tcrl.beta=1", "tcrl.eta=1e-3",
-                     "tcrl.reverse_surrogate=negated_advantage")),
+                     "tcrl.reverse_surrogate=negated_advantage"),
+            # A thief who stole only the deployed policy: the trained starts fine-tuned
+            # with the scratch start's fresh critic (transfer.attacker_critic), beside the
+            # two attack curves above with the inherited one.
+            _idp_cpu("attack_curve_fresh_critic", ATTACK_CURVE, FRESH_CRITIC),
+            _idp_cpu("beta_1_eta_1e-3_attack_curve_fresh_critic", "tcrl.beta=1",
+                     "tcrl.eta=1e-3", ATTACK_CURVE, FRESH_CRITIC)),
         reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)

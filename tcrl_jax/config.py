@@ -106,6 +106,12 @@ class TransferConfig:
     # their area ratios and of the attacker budgets the report lists: a 300K fine-tune
     # at eval_every=150000 has three points with step 0.
     eval_every: int = 0
+    # What the attacker's copy of the PPO and TCRL starts holds besides the actor and its
+    # observation statistics: "inherited", the critic trained with it (the checkpoint
+    # holds both; the paper fine-tunes the whole model); "fresh", a thief who got only
+    # the deployed policy, with the scratch start's newly initialized critic, so a start
+    # differs from PPO_Random by its actor and statistics alone.
+    attacker_critic: str = "inherited"
 
     def budget(self, ppo: PPOConfig) -> int:
         return self.env_steps or ppo.total_env_steps
@@ -169,6 +175,7 @@ class DistributedConfig:
 
 ALGOS = ("ppo", "tcrl")
 EVAL_MODES = ("auto", "alongside", "separate")
+ATTACKER_CRITICS = ("inherited", "fresh")  # transfer.attacker_critic
 MAZE = "maze"
 ENVIRONMENTS = (*registry.ROBOTS, MAZE)
 
@@ -315,6 +322,10 @@ class Config:
             section, _, name = key.rpartition(".")
             if getattr(getattr(self, section) if section else self, name):
                 raise ConfigError(f"{key} is for the MuJoCo robots; env=maze does not take it")
+        if self.transfer.attacker_critic != TransferConfig.attacker_critic:
+            raise ConfigError(f"transfer.attacker_critic={self.transfer.attacker_critic} is for "
+                              "the MuJoCo robots; env=maze's attacker fine-tunes a Q-network, "
+                              "which has no critic")
         if self.tcrl.start != "random":
             raise ConfigError(f"tcrl.start={self.tcrl.start} is for the MuJoCo robots; env=maze "
                               "trains its TCRL Q-network from a fresh initialization")
@@ -403,6 +414,9 @@ class Config:
         if settings.eval_every < 0:
             raise ConfigError(f"transfer.eval_every={settings.eval_every} must be >= 0 (0: "
                               f"eval_every={self.eval_every})")
+        if settings.attacker_critic not in ATTACKER_CRITICS:
+            raise ConfigError(f"transfer.attacker_critic={settings.attacker_critic!r}; "
+                              f"allowed: {list(ATTACKER_CRITICS)}")
 
     def _check_randomization(self) -> None:
         settings, wanted = self.randomization, self.env.num_unauthorized_domains

@@ -10,7 +10,8 @@ environments, one or more each). Evaluations run on the group's first
 one program, stage `transfer`: agent `agents_of(start, group, seeds)[s]` is seed s of
 that start on that group. Each agent is also evaluated once before its fine-tune
 (`START_RETURNS`, step 0 of its curve): what a thief's copy scores on the targets as it
-is. At the paper's 32 environments per fine-tune MJX is latency-bound, so the 3 starts
+is. `transfer.attacker_critic` says whether a thief's copy holds the trained critic.
+At the paper's 32 environments per fine-tune MJX is latency-bound, so the 3 starts
 side by side cost little more than one.
 """
 
@@ -79,16 +80,22 @@ def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, 
 
 
 def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO) -> dict:
-    """Every agent's starting policy, in `agents_of` order: seed s of its start."""
+    """Every agent's starting policy, in `agents_of` order: seed s of its start. With
+    `transfer.attacker_critic=fresh` the trained starts carry seed s of the scratch
+    start's critic instead of their own."""
+    keys = jax.random.split(jax.random.key(config.seed + 21), config.seeds)
+    scratch = loop.map_seeds(ppo.init_policy, (keys,))
     per_start = []
     for start in STARTS:
         if start == "scratch":
-            keys = jax.random.split(jax.random.key(config.seed + 21), config.seeds)
-            one_per_seed = loop.map_seeds(ppo.init_policy, (keys,))
+            one_per_seed = scratch
         else:
             stage = "source" if start == "ppo" else "tcrl"
             one_per_seed = checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
                                                   config.checkpoint_meta(start))
+            if config.transfer.attacker_critic == "fresh":
+                one_per_seed["params"] = {**one_per_seed["params"],
+                                          "critic": scratch["params"]["critic"]}
         per_start += [one_per_seed] * len(GROUPS)
     return jax.tree.map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *per_start)
 

@@ -84,6 +84,9 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
     (["transfer.num_unauthorized_domains=5"], "must be >= 1 and divide env.num_source_envs=32"),
     (["transfer.eval_domains=40"], "transfer.eval_domains=40 must be in \\[1, "),
     (["transfer.eval_every=-5"], "transfer.eval_every=-5 must be >= 0 \\(0: eval_every=150000\\)"),
+    (["transfer.attacker_critic=none"], "transfer.attacker_critic='none'; allowed: "
+     "\\['inherited', 'fresh'\\]"),
+    (["env=maze", "transfer.attacker_critic=fresh"], "has no critic"),
     (["init_from=/nonexistent/run"], "no checkpoint found at /nonexistent/run"),
     (["distributed.num_processes=2"], "coordinator='' \\(one process\\): give "
      "distributed.coordinator=HOST:PORT"),

@@ -84,6 +84,43 @@ def test_each_transfer_agent_starts_from_its_start_and_seed(finished_run):
                                       first_kernel(saved["ppo"])[seed])
 
 
+def test_a_fresh_attacker_critic_is_the_scratch_starts_critic(finished_run):
+    """transfer.attacker_critic=fresh swaps the trained starts' critics for the scratch
+    start's (seed for seed) and leaves their actors and observation statistics as saved;
+    the default keeps the critic trained with each start."""
+    import dataclasses
+
+    from tcrl_jax.agents.ppo import PPO
+
+    inherited = config_lib.load_run_config(str(finished_run))
+    fresh = dataclasses.replace(inherited, transfer=dataclasses.replace(
+        inherited.transfer, attacker_critic="fresh"))
+    meta = inherited.checkpoint_meta("ppo")
+    ppo = PPO(inherited.ppo, meta.observation_size, meta.action_size,
+              inherited.env.num_source_envs)
+    kept, swapped = (transfer.starting_policies(c, finished_run, ppo) for c in (inherited, fresh))
+
+    def part(policies, agent, *path):
+        tree = policies
+        for name in path:
+            tree = tree[name]
+        return [np.asarray(leaf)[agent] for leaf in jax.tree.leaves(tree)]
+
+    def same(a, b):
+        return all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+    critic, actor, stats = ("params", "critic"), ("params", "actor"), ("obs_stats",)
+    for group in transfer.GROUPS:
+        for seed in range(inherited.seeds):
+            scratch = transfer.agents_of("scratch", group, inherited.seeds)[seed]
+            for start in ("ppo", "tcrl"):
+                agent = transfer.agents_of(start, group, inherited.seeds)[seed]
+                assert same(part(swapped, agent, *critic), part(kept, scratch, *critic))
+                assert not same(part(kept, agent, *critic), part(kept, scratch, *critic))
+                for path in (actor, stats):
+                    assert same(part(swapped, agent, *path), part(kept, agent, *path))
+
+
 def test_tcrl_evaluates_the_source_and_its_unauthorized_domains_apart(finished_run):
     """The TCRL stage's last metrics rows hold the evaluation of its final policy on the
     source and on the unauthorized domains, each from its own environments."""
