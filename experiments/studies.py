@@ -233,7 +233,13 @@ STUDIES = {
             # two attack curves above with the inherited one.
             _idp_cpu("attack_curve_fresh_critic", ATTACK_CURVE, FRESH_CRITIC),
             _idp_cpu("beta_1_eta_1e-3_attack_curve_fresh_critic", "tcrl.beta=1",
-                     "tcrl.eta=1e-3", ATTACK_CURVE, FRESH_CRITIC)),
+                     "tcrl.eta=1e-3", ATTACK_CURVE, FRESH_CRITIC),
+            # η as the learning rate of its own Adam on the reverse term
+            # (tcrl.reverse_optimizer): the paper's η = 3e-5, whose reverse step is then
+            # about a tenth of the main one, and η = lr, as large as it.
+            _idp_cpu("reverse_optimizer", "tcrl.reverse_optimizer=true", ATTACK_CURVE),
+            _idp_cpu("reverse_optimizer_eta_3e-4", "tcrl.reverse_optimizer=true",
+                     "tcrl.eta=3e-4", ATTACK_CURVE)),
         reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)

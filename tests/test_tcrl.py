@@ -221,6 +221,58 @@ def test_the_negated_advantage_reverse_term_stops_where_the_ratio_leaves_the_cli
     assert reverse_gradient("negated_advantage") == 0.0
 
 
+def test_the_reverse_optimizer_steps_on_the_loss_without_the_reverse_term_and_on_it_alone():
+    """tcrl.reverse_optimizer: the main gradient is the loss's without the reverse term,
+    the second is the reverse term's at weight 1, and each goes through its own Adam
+    (learning rates ppo.learning_rate and η), whose updates add, as a NumPy Adam does."""
+    mb = tiny_minibatch(3)
+    tcrl = tiny_tcrl(reverse_optimizer=True)
+    params = tiny_params(tcrl)
+    (main, reverse), _ = tcrl.gradients(params, mb)
+
+    def grad_of(loss):
+        return jax.grad(lambda p: loss(p)[0])(params)
+
+    without = tiny_tcrl(use_reverse=False).loss
+    weighted_one = tiny_tcrl(eta_is_learning_rate=False, eta=1.0).loss
+    for got, want in ((main, grad_of(lambda p: without(p, mb))),
+                      (reverse, grad_of(lambda p: (weighted_one(p, mb)[0] - without(p, mb)[0],)))):
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7)
+    assert any(float(jnp.abs(g).max()) > 1e-6 for g in jax.tree.leaves(reverse))
+
+    def numpy_adam(steps, learning_rate, total_updates, max_norm=0.5, eps=1e-5):
+        """Each step's updates from a global-norm clip and Adam, the rate decayed linearly."""
+        m, v = ([np.zeros_like(x) for x in steps[0]] for _ in range(2))
+        out = []
+        for t, g in enumerate(steps, start=1):
+            scale = min(1.0, max_norm / np.sqrt(sum((x ** 2).sum() for x in g)))
+            m = [0.9 * a + 0.1 * scale * x for a, x in zip(m, g)]
+            v = [0.999 * a + 0.001 * (scale * x) ** 2 for a, x in zip(v, g)]
+            rate = learning_rate * (1 - (t - 1) / total_updates)
+            out.append([-rate * (a / (1 - 0.9 ** t)) / (np.sqrt(b / (1 - 0.999 ** t)) + eps)
+                        for a, b in zip(m, v)])
+        return out
+
+    # Two steps on a small tree {"b", "w"} (leaves in that order); reverse gradients far
+    # smaller than the main ones, as beside J_src: Adam still steps them at rate η.
+    rng = np.random.default_rng(4)
+    small = {"b": jnp.zeros(2), "w": jnp.zeros((3, 2))}
+    main_steps = [[rng.normal(size=2), rng.normal(size=(3, 2))] for _ in range(2)]
+    reverse_steps = [[3e-3 * rng.normal(size=2), 3e-3 * rng.normal(size=(3, 2))]
+                     for _ in range(2)]
+    total = CONFIG.num_collects * CONFIG.epochs * tcrl.num_minibatches
+    want = [[a + b for a, b in zip(main_step, reverse_step)] for main_step, reverse_step in
+            zip(numpy_adam(main_steps, 3e-4, total), numpy_adam(reverse_steps, 3e-5, total))]
+    state = tcrl.optimizer.init(small)
+    for t in range(2):
+        pair = tuple(dict(zip(("b", "w"), map(jnp.asarray, steps[t])))
+                     for steps in (main_steps, reverse_steps))
+        updates, state = tcrl.optimizer.update(pair, state, small)
+        for got, expected in zip(jax.tree.leaves(updates), want[t], strict=True):
+            np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-10)
+
+
 @pytest.mark.parametrize("changes, message", [
     ({"alpha": 0.0}, "tcrl.alpha=0.0 must be > 0"),
     ({"reverse_surrogate": "clip"}, "tcrl.reverse_surrogate='clip'; allowed"),
@@ -228,6 +280,8 @@ def test_the_negated_advantage_reverse_term_stops_where_the_ratio_leaves_the_cli
     ({"eta": -3e-5}, "tcrl.eta=-3e-05 must be > 0"),
     ({"kl_sign": "plus"}, "tcrl.kl_sign='plus'; allowed"),
     ({"mmd_samples": -1}, "tcrl.mmd_samples=-1 must be >= 0"),
+    ({"reverse_optimizer": True, "eta_is_learning_rate": False},
+     "cannot go with tcrl.eta_is_learning_rate=false"),
 ])
 def test_bad_tcrl_values_are_refused(changes, message):
     with pytest.raises(ValueError, match=message):
@@ -238,7 +292,8 @@ def test_bad_tcrl_values_are_refused(changes, message):
         TCRL(CONFIG, TCRLConfig(), 3, 2, 2, 2, authorized_size=4)
 
 
-def test_a_few_tcrl_iterations_on_hopper_give_finite_terms_of_the_right_signs():
+@pytest.mark.parametrize("reverse_optimizer", [False, True])
+def test_a_few_tcrl_iterations_on_hopper_give_finite_terms_of_the_right_signs(reverse_optimizer):
     from tcrl_jax import loop
     from tcrl_jax.envs import batched, domains
     from tcrl_jax.tcrl.trainer import authorized_data
@@ -247,8 +302,8 @@ def test_a_few_tcrl_iterations_on_hopper_give_finite_terms_of_the_right_signs():
     unauthorized = domains.Domain.parse("hopper", "mass.torso=1.3,friction.foot_geom=0.8")
     env = batched.make_mixed_env(source, [unauthorized], 2, 2, episode_length=50)
     config = PPOConfig(steps_per_collect=64, minibatch_size=16, epochs=2)
-    tcrl = TCRL(config, TCRLConfig(), env.observation_size, env.action_size, 2, 2,
-                authorized_size=32)
+    tcrl = TCRL(config, TCRLConfig(reverse_optimizer=reverse_optimizer), env.observation_size,
+                env.action_size, 2, 2, authorized_size=32)
     keys, _ = loop.keys_for_seeds(0, 1)
     state = loop.init_seeds(tcrl, env, keys)
     # π_auth: another random policy; D_auth: states from the source environments.

@@ -144,13 +144,19 @@ class PPO(Trainer):
         self.num_minibatches = self.minibatches_per_epoch()
         self.actor = networks.Actor(action_size, config.hidden, config.init_log_std)
         self.critic = networks.Critic(config.hidden)
-        total_updates = config.num_collects * config.epochs * self.num_minibatches
-        schedule = (optax.linear_schedule(config.learning_rate, 0.0, total_updates)
-                    if config.anneal_lr else config.learning_rate)
-        self.optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
-                                     optax.adam(schedule, eps=1e-5))
+        self.optimizer = self.clipped_adam(config.learning_rate)
 
     # -- pieces -------------------------------------------------------------
+    def clipped_adam(self, learning_rate: float) -> optax.GradientTransformation:
+        """Adam after a global-norm clip, its learning rate decayed linearly to 0 over the
+        run's gradient steps (`ppo.anneal_lr`)."""
+        config = self.config
+        total_updates = config.num_collects * config.epochs * self.num_minibatches
+        schedule = (optax.linear_schedule(learning_rate, 0.0, total_updates)
+                    if config.anneal_lr else learning_rate)
+        return optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
+                           optax.adam(schedule, eps=1e-5))
+
     def minibatches_per_epoch(self) -> int:
         return self.config.steps_per_collect // self.config.minibatch_size
 
@@ -219,6 +225,10 @@ class PPO(Trainer):
                       "entropy": entropy, "approx_kl": jnp.mean(batch["log_prob"] - log_prob),
                       "clip_fraction": jnp.mean(jnp.abs(ratio - 1) > config.clip_eps)}
 
+    def gradients(self, params, minibatch: dict):
+        """(what `self.optimizer` steps on, metrics): the loss's gradient."""
+        return jax.grad(self.loss, has_aux=True)(params, minibatch)
+
     def advantages(self, params, batch: dict):
         values = self.critic.apply(params["critic"], batch["obs"])
         next_values = self.critic.apply(params["critic"], batch["next_obs"])
@@ -285,7 +295,7 @@ class PPO(Trainer):
 
             def minibatch(carry, mb):
                 params, opt_state = carry
-                grads, metrics = jax.grad(self.loss, has_aux=True)(params, mb)
+                grads, metrics = self.gradients(params, mb)
                 updates, opt_state = self.optimizer.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), metrics
 

@@ -25,6 +25,9 @@ def check_readings(tcrl: TCRLConfig) -> None:
     if tcrl.reverse_surrogate != "literal":
         raise ValueError(f"tcrl.reverse_surrogate={tcrl.reverse_surrogate} is for the PPO "
                          "version; TCRL-DQN's J is the TD loss, which has no clipping")
+    if tcrl.reverse_optimizer:
+        raise ValueError("tcrl.reverse_optimizer=true is for the PPO version; TCRL-DQN "
+                         "weighs its reverse term in its one loss")
 
 
 @struct.dataclass

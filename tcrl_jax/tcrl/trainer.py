@@ -14,6 +14,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
 from tcrl_jax.agents import networks
@@ -40,6 +41,11 @@ class TCRLConfig:
     # (0.1) in the one loss; otherwise η is the weight itself.
     eta: float = 3e-5
     eta_is_learning_rate: bool = True
+    # η as the learning rate of a second Adam that steps on the reverse term's gradient
+    # alone (with PPO's clip and decay), its update added to the main one: Adam scales
+    # each step to its learning rate, so the reverse step is about η/lr of the main one
+    # however small its gradient is beside J_src's. Needs eta_is_learning_rate.
+    reverse_optimizer: bool = False
     # L_MMD = min(α, β·MMD) (Eq. 3); α=1, β=0.1 as Non-Transferable Learning.
     alpha: float = 1.0
     beta: float = 0.1
@@ -71,7 +77,10 @@ class TCRLConfig:
     start: str = "random"
 
     def reverse_weight(self, learning_rate: float) -> float:
-        """The weight of the reverse term in the one loss."""
+        """The weight of the reverse term in the one loss (1 with its own optimizer,
+        whose learning rate is η)."""
+        if self.reverse_optimizer:
+            return 1.0
         return self.eta / learning_rate if self.eta_is_learning_rate else self.eta
 
     def validate(self) -> None:
@@ -94,6 +103,26 @@ class TCRLConfig:
         if self.reverse_surrogate not in REVERSE_SURROGATES:
             raise ValueError(f"tcrl.reverse_surrogate={self.reverse_surrogate!r}; allowed: "
                              f"{list(REVERSE_SURROGATES)}")
+        if self.reverse_optimizer and not self.eta_is_learning_rate:
+            raise ValueError("tcrl.reverse_optimizer=true makes tcrl.eta the reverse "
+                             "optimizer's learning rate; it cannot go with "
+                             "tcrl.eta_is_learning_rate=false (η as a weight)")
+
+
+def paired_optimizer(main: optax.GradientTransformation,
+                     reverse: optax.GradientTransformation) -> optax.GradientTransformation:
+    """Steps on a pair (main gradients, reverse-term gradients), each with its own
+    optimizer, and adds the two updates (`tcrl.reverse_optimizer`)."""
+
+    def init(params):
+        return main.init(params), reverse.init(params)
+
+    def update(gradients, state, params=None):
+        main_updates, main_state = main.update(gradients[0], state[0], params)
+        reverse_updates, reverse_state = reverse.update(gradients[1], state[1], params)
+        return jax.tree.map(jnp.add, main_updates, reverse_updates), (main_state, reverse_state)
+
+    return optax.GradientTransformation(init, update)
 
 
 @struct.dataclass
@@ -163,6 +192,8 @@ class TCRL(PairedTraining, PPO):
         self.authorized_size = authorized_size
         super().__init__(config, observation_size, action_size,
                          num_source_envs + num_unauthorized_envs)
+        if tcrl.reverse_optimizer:
+            self.optimizer = paired_optimizer(self.optimizer, self.clipped_adam(tcrl.eta))
 
     def minibatches_per_epoch(self) -> int:
         return self.config.steps_per_collect // 2 // self.config.minibatch_size
@@ -268,3 +299,19 @@ class TCRL(PairedTraining, PPO):
                       "entropy": entropy, "approx_kl": parts["source"]["approx_kl"],
                       "clip_fraction": jnp.mean(jnp.abs(parts["source"]["ratio"] - 1)
                                                 > config.clip_eps)}
+
+    def gradients(self, params, minibatch: dict):
+        """The loss's gradient; with `tcrl.reverse_optimizer`, the pair (gradient of the
+        loss without the reverse term, gradient of the reverse term L_MMD·J_unauth) from
+        one forward pass."""
+        if not self.tcrl.reverse_optimizer:
+            return super().gradients(params, minibatch)
+
+        def main_and_reverse(params):
+            loss, metrics = self.loss(params, minibatch)
+            reverse = metrics["reverse_term"]  # weight 1 here: the loss holds +L_MMD·J_unauth
+            return jnp.stack([loss - reverse, reverse]), metrics
+
+        jacobian, metrics = jax.jacrev(main_and_reverse, has_aux=True)(params)
+        return (jax.tree.map(lambda g: g[0], jacobian),
+                jax.tree.map(lambda g: g[1], jacobian)), metrics
