@@ -149,6 +149,7 @@ IDP_CPU = Run("f5_idp_cpu", "inverted_double_pendulum",
 # The transfer stage evaluated at every log interval.
 ATTACK_CURVE = f"transfer.eval_every={config_lib.Config().steps_per_log}"
 FRESH_CRITIC = "transfer.attacker_critic=fresh"
+RESET_LOG_STD = "transfer.reset_log_std=true"
 
 
 def _idp_cpu(label: str, *overrides: str) -> Run:
@@ -239,7 +240,13 @@ STUDIES = {
             # about a tenth of the main one, and η = lr, as large as it.
             _idp_cpu("reverse_optimizer", "tcrl.reverse_optimizer=true", ATTACK_CURVE),
             _idp_cpu("reverse_optimizer_eta_3e-4", "tcrl.reverse_optimizer=true",
-                     "tcrl.eta=3e-4", ATTACK_CURVE)),
+                     "tcrl.eta=3e-4", ATTACK_CURVE),
+            # In both readings that resisted, the seeds that resisted had the lowest
+            # log-std (plasticity_check.py): the same attacks with it reset first.
+            _idp_cpu("beta_1_eta_1e-3_attack_curve_reset_log_std", "tcrl.beta=1",
+                     "tcrl.eta=1e-3", ATTACK_CURVE, RESET_LOG_STD),
+            _idp_cpu("reverse_optimizer_eta_3e-4_reset_log_std", "tcrl.reverse_optimizer=true",
+                     "tcrl.eta=3e-4", ATTACK_CURVE, RESET_LOG_STD)),
         reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)

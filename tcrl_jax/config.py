@@ -112,6 +112,10 @@ class TransferConfig:
     # the deployed policy, with the scratch start's newly initialized critic, so a start
     # differs from PPO_Random by its actor and statistics alone.
     attacker_critic: str = "inherited"
+    # A thief who knows PPO resets the exploration: the PPO and TCRL starts' log-std set
+    # to the scratch start's (ppo.init_log_std) before the fine-tune. A protection that
+    # lives in a collapsed log-std does not survive it.
+    reset_log_std: bool = False
 
     def budget(self, ppo: PPOConfig) -> int:
         return self.env_steps or ppo.total_env_steps
@@ -326,6 +330,9 @@ class Config:
             raise ConfigError(f"transfer.attacker_critic={self.transfer.attacker_critic} is for "
                               "the MuJoCo robots; env=maze's attacker fine-tunes a Q-network, "
                               "which has no critic")
+        if self.transfer.reset_log_std:
+            raise ConfigError("transfer.reset_log_std=true is for the MuJoCo robots; "
+                              "env=maze's Q-network has no log-std")
         if self.tcrl.start != "random":
             raise ConfigError(f"tcrl.start={self.tcrl.start} is for the MuJoCo robots; env=maze "
                               "trains its TCRL Q-network from a fresh initialization")

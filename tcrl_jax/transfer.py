@@ -10,7 +10,8 @@ environments, one or more each). Evaluations run on the group's first
 one program, stage `transfer`: agent `agents_of(start, group, seeds)[s]` is seed s of
 that start on that group. Each agent is also evaluated once before its fine-tune
 (`START_RETURNS`, step 0 of its curve): what a thief's copy scores on the targets as it
-is. `transfer.attacker_critic` says whether a thief's copy holds the trained critic.
+is. `transfer.attacker_critic` says whether a thief's copy holds the trained critic,
+`transfer.reset_log_std` whether the thief resets its exploration first.
 At the paper's 32 environments per fine-tune MJX is latency-bound, so the 3 starts
 side by side cost little more than one.
 """
@@ -82,7 +83,7 @@ def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, 
 def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO) -> dict:
     """Every agent's starting policy, in `agents_of` order: seed s of its start. With
     `transfer.attacker_critic=fresh` the trained starts carry seed s of the scratch
-    start's critic instead of their own."""
+    start's critic instead of their own; with `transfer.reset_log_std`, its log-std."""
     keys = jax.random.split(jax.random.key(config.seed + 21), config.seeds)
     scratch = loop.map_seeds(ppo.init_policy, (keys,))
     per_start = []
@@ -93,9 +94,14 @@ def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO
             stage = "source" if start == "ppo" else "tcrl"
             one_per_seed = checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
                                                   config.checkpoint_meta(start))
+            params = one_per_seed["params"]
             if config.transfer.attacker_critic == "fresh":
-                one_per_seed["params"] = {**one_per_seed["params"],
-                                          "critic": scratch["params"]["critic"]}
+                params = {**params, "critic": scratch["params"]["critic"]}
+            if config.transfer.reset_log_std:
+                actor = params["actor"]["params"]
+                params = {**params, "actor": {**params["actor"], "params": {
+                    **actor, "log_std": scratch["params"]["actor"]["params"]["log_std"]}}}
+            one_per_seed = {**one_per_seed, "params": params}
         per_start += [one_per_seed] * len(GROUPS)
     return jax.tree.map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *per_start)
 

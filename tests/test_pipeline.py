@@ -84,21 +84,25 @@ def test_each_transfer_agent_starts_from_its_start_and_seed(finished_run):
                                       first_kernel(saved["ppo"])[seed])
 
 
-def test_a_fresh_attacker_critic_is_the_scratch_starts_critic(finished_run):
+def test_the_attackers_fresh_critic_and_reset_log_std_come_from_the_scratch_start(finished_run):
     """transfer.attacker_critic=fresh swaps the trained starts' critics for the scratch
-    start's (seed for seed) and leaves their actors and observation statistics as saved;
-    the default keeps the critic trained with each start."""
+    start's (seed for seed), transfer.reset_log_std their actors' log-std; everything else
+    stays as saved. The default keeps what was trained with each start."""
     import dataclasses
 
     from tcrl_jax.agents.ppo import PPO
 
     inherited = config_lib.load_run_config(str(finished_run))
-    fresh = dataclasses.replace(inherited, transfer=dataclasses.replace(
-        inherited.transfer, attacker_critic="fresh"))
+
+    def with_transfer(**changes):
+        return dataclasses.replace(inherited, transfer=dataclasses.replace(inherited.transfer,
+                                                                           **changes))
+
     meta = inherited.checkpoint_meta("ppo")
     ppo = PPO(inherited.ppo, meta.observation_size, meta.action_size,
               inherited.env.num_source_envs)
-    kept, swapped = (transfer.starting_policies(c, finished_run, ppo) for c in (inherited, fresh))
+    kept, fresh, reset = (transfer.starting_policies(c, finished_run, ppo) for c in (
+        inherited, with_transfer(attacker_critic="fresh"), with_transfer(reset_log_std=True)))
 
     def part(policies, agent, *path):
         tree = policies
@@ -109,16 +113,23 @@ def test_a_fresh_attacker_critic_is_the_scratch_starts_critic(finished_run):
     def same(a, b):
         return all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
 
-    critic, actor, stats = ("params", "critic"), ("params", "actor"), ("obs_stats",)
+    critic, stats = ("params", "critic"), ("obs_stats",)
+    features, head = ("params", "actor", "params", "features"), ("params", "actor", "params",
+                                                                 "Dense_0")
+    log_std = ("params", "actor", "params", "log_std")
     for group in transfer.GROUPS:
         for seed in range(inherited.seeds):
             scratch = transfer.agents_of("scratch", group, inherited.seeds)[seed]
             for start in ("ppo", "tcrl"):
                 agent = transfer.agents_of(start, group, inherited.seeds)[seed]
-                assert same(part(swapped, agent, *critic), part(kept, scratch, *critic))
-                assert not same(part(kept, agent, *critic), part(kept, scratch, *critic))
-                for path in (actor, stats):
-                    assert same(part(swapped, agent, *path), part(kept, agent, *path))
+                for swapped, path in ((fresh, critic), (reset, log_std)):
+                    assert same(part(swapped, agent, *path), part(kept, scratch, *path))
+                    assert not same(part(kept, agent, *path), part(kept, scratch, *path))
+                for path in (features, head, stats):
+                    for swapped in (fresh, reset):
+                        assert same(part(swapped, agent, *path), part(kept, agent, *path))
+                assert same(part(fresh, agent, *log_std), part(kept, agent, *log_std))
+                assert same(part(reset, agent, *critic), part(kept, agent, *critic))
 
 
 def test_tcrl_evaluates_the_source_and_its_unauthorized_domains_apart(finished_run):
