@@ -13,8 +13,9 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - table5: T_threshold at 0.8 and 1.2 times its default;
 - table6: η at 1e-5 and 5e-5; table7: λ at 1e-2 and 1e-4;
 - f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5);
-- readings_idp_cpu (not the paper's): readings of the reverse weight, TCRL's start,
-  the terms behind the selectivity and the attack at every budget, on
+- readings_idp_cpu (not the paper's): readings of the reverse weight, its surrogate and
+  optimizer, TCRL's start, the terms behind the selectivity, the attack at every budget
+  and the attacker's critic and log-std, on
   inverted_double_pendulum at a budget a 2-core CPU runs in about 20 minutes per run
   (reference f5_idp_cpu);
 - readings_hopper_fast (not the paper's): the reverse term's weight (β, η), TCRL's
@@ -198,8 +199,8 @@ STUDIES = {
             _hopper_fast("no_kl", "tcrl.use_kl=false")),
         reference=HOPPER_FAST),
     "readings_idp_cpu": Study(
-        "TCRL's reverse-term weight, start and terms, and the attack by budget, on "
-        "inverted_double_pendulum at a CPU budget", (
+        "TCRL's reverse-term weight, form, start and terms, and the attack by budget and by "
+        "what the thief resets, on inverted_double_pendulum at a CPU budget", (
             IDP_CPU,
             _idp_cpu("beta_1_eta_3e-4", "tcrl.beta=1", "tcrl.eta=3e-4"),
             _idp_cpu("start_source_beta_1_eta_3e-4", "tcrl.start=source", "tcrl.beta=1",
