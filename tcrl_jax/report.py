@@ -404,6 +404,15 @@ def budget_table(budgets: dict[str, Any]) -> list[str]:
     return lines
 
 
+def attacker_copy(config: config_lib.Config) -> str:
+    """What the attacker's copies of the PPO and TCRL policies hold (transfer.*)."""
+    critic = ("the scratch start's fresh critic" if config.transfer.attacker_critic == "fresh"
+              else "their trained critic")
+    log_std = ("their log-std reset to the scratch start's" if config.transfer.reset_log_std
+               else "their trained log-std")
+    return f"The PPO and TCRL starts are fine-tuned with {critic} and {log_std}."
+
+
 def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """report.md with Fig. 6, Fig. 7, Table 1 and the table by attacker budget, and
     report/transfer.json."""
@@ -443,7 +452,7 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
         f"Each start fine-tuned by PPO for {results['finetune_env_steps']:,} env steps with "
         f"the from-scratch settings, on the authorized domain and on "
         f"{config.transfer.num_unauthorized_domains} unauthorized domains drawn fresh; "
-        f"evaluated on {config.transfer.eval_domains} of them.", ""]
+        f"evaluated on {config.transfer.eval_domains} of them. {attacker_copy(config)}", ""]
     if "return_before_finetune" in results:
         before = results["return_before_finetune"]
         lines += ["Before any fine-tuning (step 0: what a copy of each policy scores on the "

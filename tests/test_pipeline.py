@@ -42,6 +42,7 @@ def test_every_stage_runs_and_the_report_holds_finite_ratios(finished_run):
     assert not list(run_dir.parent.glob(".*")) and (run_dir / "config.json").exists()
     text = (run_dir / "report.md").read_text()
     assert "## Table 1" in text and "TCRL_Trans_Unauth" in text
+    assert "with their trained critic and their trained log-std." in text
     for figure in ("fig6.png", "fig7.png"):
         assert (run_dir / "report" / figure).stat().st_size > 5_000
     results = json.loads((run_dir / "report" / "transfer.json").read_text())
@@ -439,6 +440,14 @@ def test_area_per_step_by_hand():
     assert report.area_per_step(np.array([0.0, 10.0, 20.0]), np.array([0.0, 10.0, 10.0])) \
         == pytest.approx(7.5)
     assert report.area_per_step(np.array([5.0]), np.array([3.0])) == 3.0
+
+
+def test_the_report_says_what_the_attackers_copies_hold():
+    config = config_lib.parse_overrides(["transfer.attacker_critic=fresh",
+                                         "transfer.reset_log_std=true"])
+    assert report.attacker_copy(config) == ("The PPO and TCRL starts are fine-tuned with the "
+                                            "scratch start's fresh critic and their log-std "
+                                            "reset to the scratch start's.")
 
 
 def test_the_report_names_the_invocations_that_made_the_run(tmp_path):
