@@ -196,7 +196,11 @@ STUDIES = {
             _hopper_fast("start_source", "tcrl.start=source"),
             _hopper_fast("eta_3e-4", "tcrl.eta=3e-4"),  # η/lr = 1: 10x
             _hopper_fast("beta_1", "tcrl.beta=1"),  # L_MMD = min(1, MMD): about 10x
-            _hopper_fast("no_kl", "tcrl.use_kl=false")),
+            _hopper_fast("no_kl", "tcrl.use_kl=false"),
+            # The reading that resisted the attack, attacked with its log-std reset: on
+            # the double pendulum the reset undid every resistance (RESULTS.md).
+            _hopper_fast("beta_1_eta_3e-4_reset_log_std", "tcrl.beta=1", "tcrl.eta=3e-4",
+                         RESET_LOG_STD)),
         reference=HOPPER_FAST),
     "readings_idp_cpu": Study(
         "TCRL's reverse-term weight, form, start and terms, and the attack by budget and by "
