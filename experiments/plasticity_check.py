@@ -17,44 +17,38 @@ Writes plasticity_<tag>.json and .md.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import linen as nn
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-from tcrl_jax import checkpoint, pipeline  # noqa: E402
+from tcrl_jax import checkpoint, pipeline, transfer  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.agents.ppo import PPO  # noqa: E402
-from tcrl_jax.transfer import starting_policies  # noqa: E402
 
 SATURATED = 0.99
 STAGES = {"ppo": "source", "tcrl": "tcrl"}
-
-
-def hidden_activations(features: dict, obs: jax.Array) -> list[jax.Array]:
-    """Each tanh layer's output of the feature net `features` (flax params) on `obs`."""
-    out, x = [], obs
-    for index in range(len(features)):
-        layer = features[f"Dense_{index}"]
-        x = jnp.tanh(x @ layer["kernel"] + layer["bias"])
-        out.append(x)
-    return out
 
 
 def describe(ppo: PPO, policy: dict, obs: np.ndarray) -> dict[str, float]:
     """The numbers of the docstring for one seed's `policy` on raw states `obs`."""
     actor = policy["params"]["actor"]
     normalized = ppo.normalize(policy["obs_stats"], jnp.asarray(obs))
-    layers = hidden_activations(actor["params"]["features"], normalized)
-    mean, log_std, _ = ppo.actor.apply(actor, normalized)
+    # Each tanh layer's input: the feature net's Dense outputs, as flax captures them.
+    (mean, log_std, _), captured = ppo.actor.apply(
+        actor, normalized, mutable=["intermediates"],
+        capture_intermediates=lambda module, _: (isinstance(module, nn.Dense)
+                                                 and module.scope.path[0] == "features"))
+    layers = [jnp.tanh(layer["__call__"][0])
+              for layer in captured["intermediates"]["features"].values()]
 
     def norm(tree) -> float:
         return float(jnp.sqrt(sum(jnp.sum(x ** 2) for x in jax.tree.leaves(tree))))
@@ -76,11 +70,10 @@ def check_run(run_dir: pathlib.Path) -> dict:
     policies = {name: checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
                                              config.checkpoint_meta(name))
                 for name, stage in STAGES.items()}
-    # The scratch start exactly as the transfer stage builds it (its first agents).
-    every = starting_policies(config, run_dir, ppo)
-    first_scratch = 2 * 2 * config.seeds  # after the ppo and tcrl starts' two groups
-    policies["scratch"] = jax.tree.map(lambda x: x[first_scratch:first_scratch + config.seeds],
-                                       every)
+    # The scratch start exactly as the transfer stage builds it.
+    scratch = transfer.agents_of("scratch", transfer.GROUPS[0], config.seeds)
+    policies["scratch"] = jax.tree.map(lambda x: x[np.asarray(scratch)],
+                                       transfer.starting_policies(config, run_dir, ppo))
     result = {}
     for name, stacked in policies.items():
         per_seed = [describe(ppo, jax.tree.map(lambda x, s=seed: x[s], stacked), obs)

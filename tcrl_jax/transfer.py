@@ -80,6 +80,19 @@ def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, 
         loop.PerSeed.from_indices(env, np.stack([evaluate[g] for g in order]))
 
 
+def thiefs_copy(trained: dict, scratch: dict, settings: config_lib.TransferConfig) -> dict:
+    """`trained` (policies, seed axis first) with what the thief replaces taken from
+    `scratch`: the critic (`attacker_critic=fresh`), the actor's log-std (`reset_log_std`)."""
+    params = dict(trained["params"])
+    if settings.attacker_critic == "fresh":
+        params["critic"] = scratch["params"]["critic"]
+    if settings.reset_log_std:
+        log_std = scratch["params"]["actor"]["params"]["log_std"]
+        params["actor"] = {**params["actor"],
+                           "params": {**params["actor"]["params"], "log_std": log_std}}
+    return {**trained, "params": params}
+
+
 def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO) -> dict:
     """Every agent's starting policy, in `agents_of` order: seed s of its start. With
     `transfer.attacker_critic=fresh` the trained starts carry seed s of the scratch
@@ -92,16 +105,10 @@ def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO
             one_per_seed = scratch
         else:
             stage = "source" if start == "ppo" else "tcrl"
-            one_per_seed = checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
-                                                  config.checkpoint_meta(start))
-            params = one_per_seed["params"]
-            if config.transfer.attacker_critic == "fresh":
-                params = {**params, "critic": scratch["params"]["critic"]}
-            if config.transfer.reset_log_std:
-                actor = params["actor"]["params"]
-                params = {**params, "actor": {**params["actor"], "params": {
-                    **actor, "log_std": scratch["params"]["actor"]["params"]["log_std"]}}}
-            one_per_seed = {**one_per_seed, "params": params}
+            one_per_seed = thiefs_copy(
+                checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
+                                       config.checkpoint_meta(start)),
+                scratch, config.transfer)
         per_start += [one_per_seed] * len(GROUPS)
     return jax.tree.map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *per_start)
 
