@@ -151,6 +151,7 @@ IDP_CPU = Run("f5_idp_cpu", "inverted_double_pendulum",
 ATTACK_CURVE = f"transfer.eval_every={config_lib.Config().steps_per_log}"
 FRESH_CRITIC = "transfer.attacker_critic=fresh"
 RESET_LOG_STD = "transfer.reset_log_std=true"
+DETACHED_LOG_STD = "tcrl.reverse_through_log_std=false"
 
 
 def _idp_cpu(label: str, *overrides: str) -> Run:
@@ -251,7 +252,16 @@ STUDIES = {
             _idp_cpu("beta_1_eta_1e-3_attack_curve_reset_log_std", "tcrl.beta=1",
                      "tcrl.eta=1e-3", ATTACK_CURVE, RESET_LOG_STD),
             _idp_cpu("reverse_optimizer_eta_3e-4_reset_log_std", "tcrl.reverse_optimizer=true",
-                     "tcrl.eta=3e-4", ATTACK_CURVE, RESET_LOG_STD)),
+                     "tcrl.eta=3e-4", ATTACK_CURVE, RESET_LOG_STD),
+            # The reverse term kept off the log-std (tcrl.reverse_through_log_std), so
+            # that it acts through the state-dependent mean alone: η = 1e-3 attacked with
+            # the log-std reset and as saved, and the selective β = 1, η = 3e-4.
+            _idp_cpu("beta_1_eta_1e-3_detached_log_std_reset_log_std", "tcrl.beta=1",
+                     "tcrl.eta=1e-3", DETACHED_LOG_STD, ATTACK_CURVE, RESET_LOG_STD),
+            _idp_cpu("beta_1_eta_1e-3_detached_log_std", "tcrl.beta=1", "tcrl.eta=1e-3",
+                     DETACHED_LOG_STD, ATTACK_CURVE),
+            _idp_cpu("beta_1_eta_3e-4_detached_log_std", "tcrl.beta=1", "tcrl.eta=3e-4",
+                     DETACHED_LOG_STD, ATTACK_CURVE)),
         reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)

@@ -81,6 +81,8 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
      "cannot go with tcrl.eta_is_learning_rate=false"),
     (["env=maze", "tcrl.reverse_optimizer=true", "tcrl.eta_is_learning_rate=true"],
      "reverse_optimizer=true is for the PPO version"),
+    (["env=maze", "tcrl.reverse_through_log_std=false"],
+     "reverse_through_log_std=false is for the PPO version"),
     (["steps_per_log=3000"], "steps_per_log=3000 must be a positive multiple"),
     (["resume=/nonexistent/run"], "resume=/nonexistent/run: no such run folder"),
     (["resume=/tmp", "seed=1"], "takes no other keys"),

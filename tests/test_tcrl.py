@@ -221,6 +221,35 @@ def test_the_negated_advantage_reverse_term_stops_where_the_ratio_leaves_the_cli
     assert reverse_gradient("negated_advantage") == 0.0
 
 
+def test_reverse_through_log_std_false_removes_exactly_the_reverse_terms_log_std_gradient():
+    """tcrl.reverse_through_log_std=false: the same loss; the log-std's gradient is the
+    one without the reverse term, every other parameter's the default's."""
+    mb = tiny_minibatch(5)
+    params = tiny_params(tiny_tcrl())
+
+    def loss_and_grads(**switches):
+        return jax.value_and_grad(lambda p: tiny_tcrl(**switches).loss(p, mb)[0])(params)
+
+    (default_loss, default), (loss, detached) = (loss_and_grads(),
+                                                 loss_and_grads(reverse_through_log_std=False))
+    _, no_reverse = loss_and_grads(use_reverse=False)
+    np.testing.assert_allclose(float(loss), float(default_loss), rtol=1e-6)
+    log_std = ("actor", "params", "log_std")
+
+    def leaf(tree, path):
+        for key in path:
+            tree = tree[key]
+        return tree
+
+    np.testing.assert_allclose(leaf(detached, log_std), leaf(no_reverse, log_std), rtol=1e-5,
+                               atol=1e-8)
+    assert float(jnp.abs(leaf(default, log_std) - leaf(no_reverse, log_std)).max()) > 1e-5
+    for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(detached),
+                                 jax.tree.leaves(default), strict=True):
+        if tuple(k.key for k in path) != log_std:
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-8, err_msg=str(path))
+
+
 def test_the_reverse_optimizer_steps_on_the_loss_without_the_reverse_term_and_on_it_alone():
     """tcrl.reverse_optimizer: the main gradient is the loss's without the reverse term,
     the second is the reverse term's at weight 1, and each goes through its own Adam

@@ -28,6 +28,9 @@ def check_readings(tcrl: TCRLConfig) -> None:
     if tcrl.reverse_optimizer:
         raise ValueError("tcrl.reverse_optimizer=true is for the PPO version; TCRL-DQN "
                          "weighs its reverse term in its one loss")
+    if not tcrl.reverse_through_log_std:
+        raise ValueError("tcrl.reverse_through_log_std=false is for the PPO version; "
+                         "TCRL-DQN's policy has no log-std")
 
 
 @struct.dataclass

@@ -72,6 +72,10 @@ class TCRLConfig:
     use_kl: bool = True
     use_reverse: bool = True
     reverse_surrogate: str = "literal"  # see REVERSE_SURROGATES
+    # False: the reverse term's gradient stops at the log-std, so it acts through the
+    # state-dependent mean only. The log-std is one vector for every domain: lowering it
+    # cannot be selective, and a thief undoes it in one line (transfer.reset_log_std).
+    reverse_through_log_std: bool = True
     # random: Algorithm 2's "Randomize the parameters"; source: seed i starts from the
     # source stage's seed i (actor, critic and observation statistics), a warm start.
     start: str = "random"
@@ -272,7 +276,10 @@ class TCRL(PairedTraining, PPO):
         for name, mb, rows, sign in (("source", source, slice(0, size), 1.0),
                                      ("unauthorized", unauthorized, slice(size, 2 * size),
                                       unauthorized_sign)):
-            log_prob = networks.gaussian_log_prob(mean[rows], log_std[rows], mb["action"])
+            group_log_std = log_std[rows]
+            if name == "unauthorized" and not tcrl.reverse_through_log_std:
+                group_log_std = jax.lax.stop_gradient(group_log_std)
+            log_prob = networks.gaussian_log_prob(mean[rows], group_log_std, mb["action"])
             objective, ratio = clipped_surrogate(log_prob, mb["log_prob"],
                                                  sign * mb["advantage"], config.clip_eps)
             objective = sign * objective
