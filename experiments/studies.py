@@ -261,7 +261,12 @@ STUDIES = {
             _idp_cpu("beta_1_eta_1e-3_detached_log_std", "tcrl.beta=1", "tcrl.eta=1e-3",
                      DETACHED_LOG_STD, ATTACK_CURVE),
             _idp_cpu("beta_1_eta_3e-4_detached_log_std", "tcrl.beta=1", "tcrl.eta=3e-4",
-                     DETACHED_LOG_STD, ATTACK_CURVE)),
+                     DETACHED_LOG_STD, ATTACK_CURVE),
+            # What survived that reset was a selective delay at a third of PPO's source
+            # return: does a 10x KL anchor to π_auth keep the source and the delay?
+            _idp_cpu("beta_1_eta_1e-3_detached_log_std_lam_1e-2_reset_log_std", "tcrl.beta=1",
+                     "tcrl.eta=1e-3", DETACHED_LOG_STD, "tcrl.lam=1e-2", ATTACK_CURVE,
+                     RESET_LOG_STD)),
         reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
