@@ -1,12 +1,14 @@
-"""Time of one gradient of the PPO loss and of the TCRL loss, at several minibatch sizes.
+"""Time of one gradient of the PPO loss and of the TCRL loss (and of the TCRL gradient
+pair of `tcrl.reverse_optimizer`), at several minibatch sizes.
 
     python experiments/bench_loss.py [--sizes 64,256,1024] [--repeats 20] [--tag cpu]
 
 PPO's minibatch holds 2·n transitions, TCRL's n source + n unauthorized transitions
 and n D_auth states (the same samples per gradient step, as in bench_ppo). Hopper's
-sizes (11 observations, 3 actions), random inputs. Only the trainers' public `loss`
-is used, so the script runs on older commits too (for before/after comparisons); a
-size that fails (out of memory, say) is recorded with its error.
+sizes (11 observations, 3 actions), random inputs. Only the trainers' public `loss` is
+used (and `gradients` where the pair exists), so the script runs on older commits too
+(for before/after comparisons); a size that fails (out of memory, say) is recorded with
+its error.
 """
 
 from __future__ import annotations
@@ -55,15 +57,21 @@ def measure(n: int, repeats: int) -> dict:
                   "authorized": {"obs": source["obs"], "mean": jnp.zeros((n, ACTIONS)),
                                  "log_std": jnp.zeros((n, ACTIONS))}}
     row = {"minibatch": n}
-    for name, trainer, batch in (("ppo", ppo, group(2 * n, jax.random.key(3))),
-                                 ("tcrl", tcrl, tcrl_batch)):
-        grad = jax.jit(jax.grad(lambda p, b, t=trainer: t.loss(p, b)[0]))
+    timed = [("ppo", ppo, group(2 * n, jax.random.key(3)), None), ("tcrl", tcrl, tcrl_batch, None)]
+    if hasattr(TCRLConfig, "reverse_optimizer"):  # the gradient pair, from commit e1330aa on
+        paired = TCRL(config, TCRLConfig(reverse_optimizer=True), OBSERVATIONS, ACTIONS, 4, 4,
+                      authorized_size=n)
+        timed.append(("tcrl_reverse_optimizer", paired, tcrl_batch,
+                      jax.jit(lambda p, b: paired.gradients(p, b)[0])))
+    for name, trainer, batch, grad in timed:
+        grad = grad or jax.jit(jax.grad(lambda p, b, t=trainer: t.loss(p, b)[0]))
         try:
             row[f"{name}_grad_ms"] = milliseconds(grad, params, batch, repeats=repeats)
         except Exception as error:  # noqa: BLE001 (an out-of-memory size is a result)
             row[f"{name}_error"] = str(error).splitlines()[0][:200]
-    if "ppo_grad_ms" in row and "tcrl_grad_ms" in row:
-        row["tcrl_over_ppo"] = row["tcrl_grad_ms"] / row["ppo_grad_ms"]
+    for name in ("tcrl", "tcrl_reverse_optimizer"):
+        if "ppo_grad_ms" in row and f"{name}_grad_ms" in row:
+            row[f"{name}_over_ppo"] = row[f"{name}_grad_ms"] / row["ppo_grad_ms"]
     return row
 
 
