@@ -319,6 +319,8 @@ class TCRL(PairedTraining, PPO):
             reverse = metrics["reverse_term"]  # weight 1 here: the loss holds +L_MMD·J_unauth
             return jnp.stack([loss - reverse, reverse]), metrics
 
-        jacobian, metrics = jax.jacrev(main_and_reverse, has_aux=True)(params)
-        return (jax.tree.map(lambda g: g[0], jacobian),
-                jax.tree.map(lambda g: g[1], jacobian)), metrics
+        # One forward pass, two pullbacks: jax.jacrev's vmap over the two cotangents made
+        # XLA:CPU crash at a minibatch of 8,192 and took 4.5x one gradient at 1,024.
+        _, pullback, metrics = jax.vjp(main_and_reverse, params, has_aux=True)
+        (main,), (reverse,) = (pullback(jnp.array([1.0, 0.0])), pullback(jnp.array([0.0, 1.0])))
+        return (main, reverse), metrics
