@@ -57,14 +57,18 @@ def measure(n: int, repeats: int) -> dict:
                   "authorized": {"obs": source["obs"], "mean": jnp.zeros((n, ACTIONS)),
                                  "log_std": jnp.zeros((n, ACTIONS))}}
     row = {"minibatch": n}
-    timed = [("ppo", ppo, group(2 * n, jax.random.key(3)), None), ("tcrl", tcrl, tcrl_batch, None)]
+
+    def loss_gradient(trainer):
+        return jax.jit(jax.grad(lambda p, b: trainer.loss(p, b)[0]))
+
+    timed = [("ppo", loss_gradient(ppo), group(2 * n, jax.random.key(3))),
+             ("tcrl", loss_gradient(tcrl), tcrl_batch)]
     if hasattr(TCRLConfig, "reverse_optimizer"):  # the gradient pair, from commit e1330aa on
         paired = TCRL(config, TCRLConfig(reverse_optimizer=True), OBSERVATIONS, ACTIONS, 4, 4,
                       authorized_size=n)
-        timed.append(("tcrl_reverse_optimizer", paired, tcrl_batch,
-                      jax.jit(lambda p, b: paired.gradients(p, b)[0])))
-    for name, trainer, batch, grad in timed:
-        grad = grad or jax.jit(jax.grad(lambda p, b, t=trainer: t.loss(p, b)[0]))
+        timed.append(("tcrl_reverse_optimizer",
+                      jax.jit(lambda p, b: paired.gradients(p, b)[0]), tcrl_batch))
+    for name, grad, batch in timed:
         try:
             row[f"{name}_grad_ms"] = milliseconds(grad, params, batch, repeats=repeats)
         except Exception as error:  # noqa: BLE001 (an out-of-memory size is a result)

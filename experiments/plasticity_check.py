@@ -30,12 +30,11 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-from tcrl_jax import checkpoint, pipeline, transfer  # noqa: E402
+from tcrl_jax import pipeline, transfer  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.agents.ppo import PPO  # noqa: E402
 
 SATURATED = 0.99
-STAGES = {"ppo": "source", "tcrl": "tcrl"}
 
 
 def describe(ppo: PPO, policy: dict, obs: np.ndarray) -> dict[str, float]:
@@ -67,9 +66,7 @@ def check_run(run_dir: pathlib.Path) -> dict:
     meta = config.checkpoint_meta("ppo")
     ppo = PPO(config.ppo, meta.observation_size, meta.action_size, config.env.num_source_envs)
     obs = pipeline.load_authorized_dataset(config, run_dir)
-    policies = {name: checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
-                                             config.checkpoint_meta(name))
-                for name, stage in STAGES.items()}
+    policies = transfer.trained_policies(config, run_dir, ppo)
     # The scratch start exactly as the transfer stage builds it.
     scratch = transfer.agents_of("scratch", transfer.GROUPS[0], config.seeds)
     policies["scratch"] = jax.tree.map(lambda x: x[np.asarray(scratch)],

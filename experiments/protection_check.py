@@ -35,14 +35,14 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-from tcrl_jax import checkpoint, loop, pipeline, randomization, sharding  # noqa: E402
+from tcrl_jax import loop, pipeline, randomization, sharding  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.agents.ppo import PPO  # noqa: E402
 from tcrl_jax.envs import batched  # noqa: E402
 from tcrl_jax.envs import domains as domains_lib  # noqa: E402
 from tcrl_jax.transfer import TARGETS, evaluation_indices, target_domains  # noqa: E402
-
-POLICIES = {"ppo": "source", "tcrl": "tcrl"}  # policy -> the stage that trained it
+from tcrl_jax.transfer import TRAINED_STAGE as POLICIES  # noqa: E402
+from tcrl_jax.transfer import trained_policies  # noqa: E402
 
 
 def transfer_targets(config: config_lib.Config, run_dir: pathlib.Path) -> list:
@@ -82,9 +82,7 @@ def evaluate_groups(config: config_lib.Config, run_dir: pathlib.Path, per_group:
     env = batched.make_env(every, 1, config.env.episode_length)
     meta = config.checkpoint_meta("ppo")
     ppo = PPO(config.ppo, meta.observation_size, meta.action_size, config.env.num_source_envs)
-    loaded = {name: checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
-                                           config.checkpoint_meta(name))
-              for name, stage in POLICIES.items()}
+    loaded = trained_policies(config, run_dir, ppo)
     first, indices, agents, policies = 0, [], [], []
     for group, found in groups.items():
         group_indices = evaluation_indices((first, len(found), per_group))

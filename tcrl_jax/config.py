@@ -113,8 +113,8 @@ class TransferConfig:
     # differs from PPO_Random by its actor and statistics alone.
     attacker_critic: str = "inherited"
     # A thief who knows PPO resets the exploration: the PPO and TCRL starts' log-std set
-    # to the scratch start's (ppo.init_log_std) before the fine-tune. A protection that
-    # lives in a collapsed log-std does not survive it.
+    # to the scratch start's (ppo.init_log_std) before the fine-tune, so the copy explores
+    # as a fresh start does. Every resistance measured on IDP so far fell to it.
     reset_log_std: bool = False
 
     def budget(self, ppo: PPOConfig) -> int:

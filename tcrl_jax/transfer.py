@@ -33,6 +33,7 @@ from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.logging import record_or_reuse_json, write_json
 
 STARTS = ("ppo", "tcrl", "scratch")  # Table 1: PPO source, TCRL, PPO_Random
+TRAINED_STAGE = {"ppo": "source", "tcrl": "tcrl"}  # each trained start: the stage that made it
 GROUPS = ("authorized", "unauthorized")
 TARGETS = "targets.json"
 START_RETURNS = "start_returns.json"
@@ -93,23 +94,25 @@ def thiefs_copy(trained: dict, scratch: dict, settings: config_lib.TransferConfi
     return {**trained, "params": params}
 
 
+def trained_policies(config: config_lib.Config, run_dir: pathlib.Path,
+                     ppo: PPO) -> dict[str, dict]:
+    """The PPO source and TCRL policies as their stages saved them (seed axis first)."""
+    return {start: checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
+                                          config.checkpoint_meta(start))
+            for start, stage in TRAINED_STAGE.items()}
+
+
 def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO) -> dict:
     """Every agent's starting policy, in `agents_of` order: seed s of its start. With
     `transfer.attacker_critic=fresh` the trained starts carry seed s of the scratch
     start's critic instead of their own; with `transfer.reset_log_std`, its log-std."""
     keys = jax.random.split(jax.random.key(config.seed + 21), config.seeds)
     scratch = loop.map_seeds(ppo.init_policy, (keys,))
+    copies = {start: thiefs_copy(policy, scratch, config.transfer)
+              for start, policy in trained_policies(config, run_dir, ppo).items()}
     per_start = []
     for start in STARTS:
-        if start == "scratch":
-            one_per_seed = scratch
-        else:
-            stage = "source" if start == "ppo" else "tcrl"
-            one_per_seed = thiefs_copy(
-                checkpoint.load_policy(run_dir / stage, ppo.policy_template(),
-                                       config.checkpoint_meta(start)),
-                scratch, config.transfer)
-        per_start += [one_per_seed] * len(GROUPS)
+        per_start += [copies.get(start, scratch)] * len(GROUPS)
     return jax.tree.map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *per_start)
 
 

@@ -273,13 +273,14 @@ class TCRL(PairedTraining, PPO):
         # negated_advantage: J_unauth becomes −J(−A), so that the subtracted reverse
         # term is +J(−A) (REVERSE_SURROGATES).
         unauthorized_sign = -1.0 if tcrl.reverse_surrogate == "negated_advantage" else 1.0
-        for name, mb, rows, sign in (("source", source, slice(0, size), 1.0),
-                                     ("unauthorized", unauthorized, slice(size, 2 * size),
-                                      unauthorized_sign)):
-            group_log_std = log_std[rows]
-            if name == "unauthorized" and not tcrl.reverse_through_log_std:
-                group_log_std = jax.lax.stop_gradient(group_log_std)
-            log_prob = networks.gaussian_log_prob(mean[rows], group_log_std, mb["action"])
+        # The unauthorized objective enters the loss only through the reverse term.
+        reverse_log_std = (log_std if tcrl.reverse_through_log_std
+                           else jax.lax.stop_gradient(log_std))
+        for name, mb, rows, sign, group_log_std in (
+                ("source", source, slice(0, size), 1.0, log_std),
+                ("unauthorized", unauthorized, slice(size, 2 * size), unauthorized_sign,
+                 reverse_log_std)):
+            log_prob = networks.gaussian_log_prob(mean[rows], group_log_std[rows], mb["action"])
             objective, ratio = clipped_surrogate(log_prob, mb["log_prob"],
                                                  sign * mb["advantage"], config.clip_eps)
             objective = sign * objective
