@@ -15,6 +15,10 @@ import time
 
 from tcrl_jax.sharding import is_primary
 
+# metrics.csv's column of seconds of training so far, on the host clock (TensorBoard
+# events carry their own wall time, so it is not also a scalar there).
+WALL_KEY = "wall_s"
+
 
 def write_text(path: pathlib.Path, text: str) -> None:
     """Write a text file atomically (process 0 only): a reader never sees half of it."""
@@ -166,7 +170,7 @@ class MetricsLogger:
                 writer.writeheader()
             writer.writerows(rows)
         for name in rows[0]:
-            if name in ("env_steps", "seed"):
+            if name in ("env_steps", "seed", WALL_KEY):
                 continue
             values = [row[name] for row in rows if isinstance(row[name], (int, float))]
             finite = [v for v in values if math.isfinite(v)]

@@ -31,7 +31,7 @@ from flax import struct
 
 from tcrl_jax import checkpoint, evaluation, sharding, stopping
 from tcrl_jax.agents.trainer import Evaluation
-from tcrl_jax.logging import MetricsLogger, Progress, write_json
+from tcrl_jax.logging import WALL_KEY, MetricsLogger, Progress, write_json
 
 SUMMARY = "summary.json"
 
@@ -396,6 +396,10 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             logger.log(step, rows)
 
     started = time.perf_counter()
+    # wall_s counts this stage's training time over every process that ran it (a resume
+    # continues from the last kept row), so that speed reads off metrics.csv.
+    wall_before = float(logger.previous_rows()[-1].get(WALL_KEY, 0.0)) \
+        if logger.previous_rows() else 0.0
     collects = int(sharding.to_host(state.collects).reshape(-1)[0])
     try:
         while collects < schedule.total_collects:
@@ -405,6 +409,9 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             collects += chunk
             step = collects * schedule.steps_per_collect
             rows = _seed_rows(sharding.to_host(metrics), last_return, eval_keys)
+            wall = round(wall_before + time.perf_counter() - started, 3)
+            for row in rows:
+                row[WALL_KEY] = wall
             progress.update(step, _finite_mean(last_return))
             last = collects == schedule.total_collects
             signum = 0 if last else stopping.asked()

@@ -36,6 +36,12 @@ def run(stage_dir, num_seeds=1, seed=0, policy=None, eval_every=128, env_state=T
 
 
 def read_rows(stage_dir):
+    """metrics.csv's rows without the wall clock, which no two runs share."""
+    return [{k: v for k, v in row.items() if k != logging.WALL_KEY}
+            for row in read_walled_rows(stage_dir)]
+
+
+def read_walled_rows(stage_dir):
     with (stage_dir / "metrics.csv").open() as handle:
         return list(csv.DictReader(handle))
 
@@ -105,8 +111,13 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypat
     stopped = tmp_path / "stopped"
     assert not (stopped / loop.SUMMARY).exists()
     assert [int(r["env_steps"]) for r in read_rows(stopped)] == [128, 256]
+    walls_before = [float(r[logging.WALL_KEY]) for r in read_walled_rows(stopped)]
     resumed = run(stopped)
     assert read_rows(stopped) == read_rows(tmp_path / "through")
+    # The training time goes on from the last kept row, not from zero.
+    walls = [float(r[logging.WALL_KEY]) for r in read_walled_rows(stopped)]
+    assert walls[:2] == walls_before and walls_before[0] > 0
+    assert all(b > a for a, b in zip(walls, walls[1:]))
     for key in ("final_eval_return_deterministic", "best_eval_return_stochastic",
                 "final_train_episode_return", "evaluations"):
         assert resumed[key] == through[key]
