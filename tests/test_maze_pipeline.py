@@ -14,6 +14,12 @@ from tcrl_jax.envs import maze
 from tcrl_jax.logging import read_metrics
 
 
+def rows_without_wall(path: pathlib.Path) -> list[dict]:
+    """metrics.csv's rows without the wall clock, which no two runs share."""
+    return [{k: v for k, v in row.items() if k != logging.WALL_KEY}
+            for row in read_metrics(path)[1]]
+
+
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> pathlib.Path:
     root = tmp_path_factory.mktemp("maze_runs")
@@ -48,7 +54,7 @@ def test_a_rerun_skips_finished_stages_and_an_unfinished_one_is_redone(run_dir, 
     copy = tmp_path / run_dir.name
     shutil.copytree(run_dir, copy)
     target = copy / "transfer" / "unauthorized"
-    before = read_metrics(target / "metrics.csv")[1]
+    before = rows_without_wall(target / "metrics.csv")
     # A kill during this stage: no summary, the checkpoint of its end not yet written.
     (target / "summary.json").unlink()
     shutil.rmtree(target / "checkpoints")
@@ -59,7 +65,7 @@ def test_a_rerun_skips_finished_stages_and_an_unfinished_one_is_redone(run_dir, 
     for stage in ("source", "authorized", "tcrl", "transfer/authorized"):
         assert f"[{stage}] finished earlier" in out
     assert "[transfer/unauthorized] finished earlier" not in out
-    assert read_metrics(target / "metrics.csv")[1] == before  # the same program, rerun
+    assert rows_without_wall(target / "metrics.csv") == before  # the same program, rerun
     assert (copy / "report.md").exists()
 
 
@@ -125,5 +131,5 @@ def test_sigterm_stops_the_run_with_a_checkpoint_that_a_resume_goes_on_from(
     assert int(saved) == steps[-1] < 48_000
     assert train.main([f"resume={stopped}"]) == 0
     for stage in ("source", "tcrl", "transfer/unauthorized"):
-        assert (read_metrics(stopped / stage / "metrics.csv")
-                == read_metrics(run_dir / stage / "metrics.csv")), stage
+        assert (rows_without_wall(stopped / stage / "metrics.csv")
+                == rows_without_wall(run_dir / stage / "metrics.csv")), stage
