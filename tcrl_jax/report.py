@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import pathlib
 from typing import Any
 
@@ -19,7 +20,7 @@ import numpy as np
 
 from tcrl_jax import checkpoint, evaluation, loop
 from tcrl_jax import config as config_lib
-from tcrl_jax.logging import read_metrics, write_json, write_text
+from tcrl_jax.logging import WALL_KEY, duration, read_metrics, write_json, write_text
 
 REPORT = "report.md"
 
@@ -175,6 +176,52 @@ def _plot_maze(config: config_lib.Config, run_dir: pathlib.Path, out_dir: pathli
     plt.close(fig)
 
 
+STAGE_ORDER = ("source", "authorized", "randomization", "tcrl", "transfer")
+
+
+def stage_times(run_dir: pathlib.Path) -> list[dict[str, Any]]:
+    """Each finished stage (a folder with a summary), in pipeline order: its agents, env
+    steps per agent, training seconds and env steps/s over all agents. The seconds are
+    metrics.csv's wall_s, over every process that ran the stage; a stage logged before
+    that column has only its last process's (`all_processes` false)."""
+    def order(path: pathlib.Path) -> tuple:
+        parts = path.relative_to(run_dir).parts
+        first = STAGE_ORDER.index(parts[0]) if parts[0] in STAGE_ORDER else len(STAGE_ORDER)
+        return first, parts
+    stages = []
+    for stage_dir in sorted((p.parent for p in run_dir.rglob(loop.SUMMARY)), key=order):
+        _, rows = read_metrics(stage_dir / "metrics.csv")
+        if not rows:
+            continue
+        summary = json.loads((stage_dir / loop.SUMMARY).read_text())
+        agents = sum(row["env_steps"] == rows[-1]["env_steps"] for row in rows)
+        wall = rows[-1].get(WALL_KEY)
+        all_processes = isinstance(wall, float) and math.isfinite(wall)
+        seconds = wall if all_processes else summary.get("wall_s_this_process")
+        stages.append({"stage": "/".join(stage_dir.relative_to(run_dir).parts),
+                       "agents": agents, "env_steps_per_agent": summary["env_steps"],
+                       "training_s": seconds, "all_processes": all_processes,
+                       "env_steps_per_s": agents * summary["env_steps"] / seconds
+                       if seconds else None})
+    return stages
+
+
+def stage_table(stages: list[dict[str, Any]]) -> list[str]:
+    """The report's section on what each stage cost."""
+    lines = ["## Stages", "",
+             "| stage | agents | env steps each | training time | env steps/s, all agents |",
+             "|---|---:|---:|---:|---:|"]
+    for stage in stages:
+        seconds = stage["training_s"]
+        time = "" if seconds is None else duration(seconds) + (
+            "" if stage["all_processes"] else " (last process)")
+        rate = "" if stage["env_steps_per_s"] is None else f"{stage['env_steps_per_s']:,.0f}"
+        lines.append(f"| {stage['stage']} | {stage['agents']} | "
+                     f"{stage['env_steps_per_agent']:,} | {time} | {rate} |")
+    return lines + ["", "Training time includes compilation and evaluations; it leaves out "
+                    "the time between a stop and its resume.", ""]
+
+
 def write_maze_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     from tcrl_jax.envs import maze
     from tcrl_jax.maze_pipeline import STARTS
@@ -187,8 +234,9 @@ def write_maze_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     matrix = _greedy_on_layouts(config, run_dir, layouts)
     _plot_maze(config, run_dir, out_dir, STARTS)
     entries, ran = invocations(run_dir)
+    stages = stage_times(run_dir)
     result = {"transfer": table, "greedy_return_by_stage": matrix, "seeds": config.seeds,
-              "finetune_env_steps": config.maze.finetune_env_steps,
+              "finetune_env_steps": config.maze.finetune_env_steps, "stages": stages,
               "provenance": entries[-1], "invocations": entries}
     write_json(out_dir / "transfer.json", result)
 
@@ -219,6 +267,7 @@ def write_maze_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
             reached = ", ".join("—" if s is None else f"{s:,.0f}" for s in row["steps_to_goal"])
             lines.append(f"| {target} | {start} | {row['final_greedy_return']:.1f} | "
                          f"{row['mean_train_return']:.1f} | {reached} |")
+    lines += ["", *stage_table(stages)]
     _publish(run_dir, lines)
     return result
 
@@ -431,6 +480,7 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
         results["tcrl_unauthorized_return"] = unauthorized["mean"]
     results.update({"source_return": source_return, "seeds": config.seeds,
                     "finetune_env_steps": config.transfer.budget(config.ppo),
+                    "stages": stage_times(run_dir),
                     "provenance": entries[-1], "invocations": entries})
     write_json(out_dir / "transfer.json", results)
 
@@ -482,5 +532,6 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
               + ("from step 0." if results["area_from_step_0"] else
                  "from its first evaluation (this run has no step-0 evaluation)."), ""]
     lines += budget_table(results["by_attacker_budget"])
+    lines += ["", *stage_table(results["stages"])]
     _publish(run_dir, lines)
     return results

@@ -461,3 +461,41 @@ def test_the_report_names_the_invocations_that_made_the_run(tmp_path):
     assert report.invocations(tmp_path)[1].startswith(
         "Run in 2 invocations started from 2026-12-17T05:20:06+00:00 to "
         "2026-12-17T06:00:00+00:00: commit(s) abc1234, def5678; cpu: cpu (2)")
+
+
+def test_the_report_lists_each_stage_with_its_agents_steps_and_training_time(finished_run):
+    config = config_lib.load_run_config(str(finished_run))
+    stages = json.loads((finished_run / "report" / "transfer.json").read_text())["stages"]
+    rounds = sorted(p.name for p in (finished_run / "randomization").glob("round*"))
+    assert [s["stage"] for s in stages] == ["source", "authorized",
+                                            *(f"randomization/{r}" for r in rounds),
+                                            "tcrl", "transfer"]
+    agents = {"source": SEEDS, "authorized": 1, "tcrl": SEEDS,
+              "transfer": len(transfer.STARTS) * len(transfer.GROUPS) * SEEDS}
+    for stage in stages:
+        summary = json.loads((finished_run / stage["stage"] / "summary.json").read_text())
+        assert stage["env_steps_per_agent"] == summary["env_steps"]
+        assert stage["agents"] == agents.get(stage["stage"],
+                                             config.randomization.candidates_per_round)
+        assert stage["all_processes"] and stage["training_s"] > 0
+        assert stage["env_steps_per_s"] == pytest.approx(
+            stage["agents"] * stage["env_steps_per_agent"] / stage["training_s"])
+    assert "## Stages" in (finished_run / "report.md").read_text()
+
+
+def test_stage_times_of_a_stage_logged_before_the_wall_clock_column(tmp_path):
+    for stage, header, rows, wall in (
+            ("tcrl", "env_steps,seed,wall_s", ["50,0,4.0", "50,1,4.0", "100,0,9.0",
+                                               "100,1,9.0"], 30.0),
+            ("source", "env_steps,seed", ["100,0", "100,1", "100,2"], 12.5)):
+        (tmp_path / stage).mkdir()
+        (tmp_path / stage / "metrics.csv").write_text("\n".join([header, *rows]) + "\n")
+        (tmp_path / stage / "summary.json").write_text(json.dumps(
+            {"env_steps": 100, "wall_s_this_process": wall}))
+    source, tcrl = report.stage_times(tmp_path)
+    assert (source["stage"], source["agents"], source["training_s"],
+            source["all_processes"]) == ("source", 3, 12.5, False)
+    assert source["env_steps_per_s"] == pytest.approx(300 / 12.5)
+    # The column's seconds (every process), not the summary's (the last process).
+    assert (tcrl["agents"], tcrl["training_s"], tcrl["all_processes"]) == (2, 9.0, True)
+    assert "12 s (last process)" in "\n".join(report.stage_table([source, tcrl]))
