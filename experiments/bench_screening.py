@@ -31,7 +31,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
-from tcrl_jax import randomization  # noqa: E402
+from tcrl_jax import loop, randomization  # noqa: E402
 from tcrl_jax.agents.ppo import PPO  # noqa: E402
 from tcrl_jax.logging import WALL_KEY, read_metrics  # noqa: E402
 
@@ -61,7 +61,8 @@ def measure(overrides: list[str], count: int, budget: int, full_budget: int) -> 
     candidates = randomization.sample_candidates(config, 0)
     meta = config.checkpoint_meta("ppo")
     ppo = PPO(config.ppo, meta.observation_size, meta.action_size, config.env.num_source_envs)
-    policies = jax.vmap(ppo.init_policy)(jax.random.split(jax.random.key(config.seed), count))
+    policies = loop.map_seeds(ppo.init_policy,
+                              (jax.random.split(jax.random.key(config.seed), count),))
     spc = config.ppo.steps_per_collect
     with tempfile.TemporaryDirectory() as stage_dir:
         started = time.perf_counter()

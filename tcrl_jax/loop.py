@@ -366,9 +366,14 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     progress = Progress(name, schedule.total_steps, agents=num_seeds)
     last_return = np.full(num_seeds, np.nan)
     eval_keys = evaluation.group_keys(list(eval_groups)) if eval_groups else evaluation.EVAL_KEYS
-    evals = _evaluations(logger.previous_rows(), eval_keys)
-    if logger.previous_rows():
-        last_return[:] = [r["episode_return"] for r in logger.previous_rows()[-num_seeds:]]
+    previous = logger.previous_rows()
+    evals = _evaluations(previous, eval_keys)
+    # wall_s counts this stage's training time over every process that ran it (a resume
+    # continues from the last kept row), so that speed reads off metrics.csv.
+    wall_before = 0.0
+    if previous:
+        last_return[:] = [r["episode_return"] for r in previous[-num_seeds:]]
+        wall_before = float(previous[-1].get(WALL_KEY, 0.0))
     if schedule.eval_alongside:
         evaluator = EvaluationsAlongside(trainer, eval_env, state.policy(), evaluation_slots(
             schedule, envs_per_agent(env), env_episode_length(eval_env)))
@@ -396,10 +401,6 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             logger.log(step, rows)
 
     started = time.perf_counter()
-    # wall_s counts this stage's training time over every process that ran it (a resume
-    # continues from the last kept row), so that speed reads off metrics.csv.
-    wall_before = float(logger.previous_rows()[-1].get(WALL_KEY, 0.0)) \
-        if logger.previous_rows() else 0.0
     collects = int(sharding.to_host(state.collects).reshape(-1)[0])
     try:
         while collects < schedule.total_collects:

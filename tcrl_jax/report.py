@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import collections
 import json
-import math
 import pathlib
 from typing import Any
 
@@ -195,8 +194,8 @@ def stage_times(run_dir: pathlib.Path) -> list[dict[str, Any]]:
             continue
         summary = json.loads((stage_dir / loop.SUMMARY).read_text())
         agents = sum(row["env_steps"] == rows[-1]["env_steps"] for row in rows)
-        wall = rows[-1].get(WALL_KEY)
-        all_processes = isinstance(wall, float) and math.isfinite(wall)
+        wall = rows[-1].get(WALL_KEY)  # None in a stage logged before the column
+        all_processes = wall is not None
         seconds = wall if all_processes else summary.get("wall_s_this_process")
         stages.append({"stage": "/".join(stage_dir.relative_to(run_dir).parts),
                        "agents": agents, "env_steps_per_agent": summary["env_steps"],
