@@ -26,18 +26,21 @@ halfcheetah run (table1_halfcheetah) is every paper table's reference column, an
 starts from a copy of the reference run's stages that its overrides do not touch
 (`shared_stages`: source, authorized and, for tcrl.* overrides, randomization; for
 transfer.* overrides also tcrl; the copy is recorded in the run folder's
-shared_stages.json): run table1 first.
+shared_stages.json): run table1 first. A variant whose overrides hold another finished
+variant's takes that one's stages where it shares more (`nearest_base`: an attack setting
+added to a TCRL reading takes the reading's TCRL policies).
 
 `run` advances the study's unfinished runs in order within `--budget-s` (one device
 call; a stopped run resumes next time; `--tar-dir` packs each run folder it touched, to
 carry back, and `--unpack-dir` restores each from the carried <name>.tgz (or its parts);
-`--until tcrl` advances each run only through its TCRL stage (one `stage=` call per
-unfinished stage: a variant whose earlier stages were copied from the reference run),
-to compare variants before paying for their transfer stages (a later call without it
-runs their transfer stages and reports); `--set` adds settings to every run of the study, such as checkpoint_env_state=false for
-runs spread over machines that may be taken back: give the same ones for every call,
-the reference run's included). `table` writes results/study_<STUDY>.json and .md: our final returns and
-ratios beside the paper's, runs without a report marked missing.
+`--runs NAME ...` advances only those runs; `--until tcrl` advances each run only through
+its TCRL stage (one `stage=` call per unfinished stage: a variant whose earlier stages
+were copied), to compare variants before paying for their transfer stages (a later call
+without it runs their transfer stages and reports); `--set` adds settings to every run
+of the study, such as checkpoint_env_state=false for runs spread over machines that may
+be taken back: give the same ones for every call, the reference run's included). `table`
+writes results/study_<STUDY>.json and .md: our final returns and ratios beside the
+paper's, runs without a report marked missing.
 """
 
 from __future__ import annotations
@@ -288,12 +291,13 @@ FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
                        "transfer.": "transfer"}
 
 
-def shared_stages(run: Run, reference: Run = CHEETAH) -> tuple[str, ...]:
-    """The stages `run` can take from `reference`: those before the first stage that
-    any of its overrides beyond the reference's is read by (none for an override not
-    listed)."""
-    own = [o for o in run.overrides if o not in reference.overrides]
-    if run == reference or not own or run.env != reference.env:
+def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
+    """The stages `run` can take from `base`: those before the first stage that any of
+    its overrides beyond `base`'s is read by (none for an override not listed, or when
+    `base` has an override `run` lacks)."""
+    own = [o for o in run.overrides if o not in base.overrides]
+    if (run == base or not own or run.env != base.env
+            or not set(base.overrides) <= set(run.overrides)):
         return ()
     firsts = []
     for override in own:
@@ -307,18 +311,36 @@ def shared_stages(run: Run, reference: Run = CHEETAH) -> tuple[str, ...]:
     return STAGES[:min(firsts)]
 
 
-def start_from_reference(run: Run, launch: tuple[str, ...] = (),
-                         reference_run: Run = CHEETAH) -> pathlib.Path | None:
-    """Create `run`'s folder with the stages it shares copied from `reference_run`'s,
-    when that run has finished them; None (nothing done) otherwise. `launch` are the
-    settings given to every run of the call (`--set`). Refuses if the two configurations
-    differ anywhere but in `run`'s overrides."""
-    shared = shared_stages(run, reference_run)
-    reference = pipeline_run.run_folder(reference_run.name)
-    if not shared or reference is None or pipeline_run.run_folder(run.name) is not None:
+def nearest_base(run: Run, bases: tuple[Run, ...]) -> tuple[Run, pathlib.Path,
+                                                           tuple[str, ...]] | None:
+    """Of `bases` (a study's runs, its reference first), the one `run` can take the most
+    stages from (`shared_stages`) among those whose folder here has finished them, with
+    its folder and those stages; the first such on a tie; None if there is none. The
+    variant that differs from a finished variant in its transfer stage alone (the log-std
+    reset of an attack) then takes that variant's TCRL policies: only the attack is new,
+    and the two attacks start from the same policies."""
+    best = None
+    for base in bases:
+        shared = shared_stages(run, base)
+        folder = pipeline_run.run_folder(base.name) if shared else None
+        if folder is None or not all(pipeline.is_finished(folder, s) for s in shared):
+            continue
+        if best is None or len(shared) > len(best[2]):
+            best = (base, folder, shared)
+    return best
+
+
+def start_from_nearest(run: Run, launch: tuple[str, ...] = (),
+                         bases: tuple[Run, ...] = (CHEETAH,)) -> pathlib.Path | None:
+    """Create `run`'s folder with the stages it shares copied from the nearest of
+    `bases` (`nearest_base`), when one has finished them; None (nothing done) otherwise,
+    or when `run` was started already. `launch` are the settings given to every run of
+    the call (`--set`). Refuses if the two configurations differ anywhere but in `run`'s
+    overrides."""
+    nearest = nearest_base(run, bases)
+    if nearest is None or pipeline_run.run_folder(run.name) is not None:
         return None
-    if not all(pipeline.is_finished(reference, stage) for stage in shared):
-        return None
+    _, reference, shared = nearest
     config = config_lib.parse_overrides([f"env={run.env}",
                                          f"run_root={pipeline_run.RUNS / run.name}",
                                          *run.overrides, *launch])
@@ -437,12 +459,19 @@ def main() -> None:
                              "earlier stages were copied from the reference run)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="settings added to every run (e.g. checkpoint_env_state=false)")
+    parser.add_argument("--runs", nargs="*", default=[], metavar="NAME",
+                        help="advance only these runs of the study (names as `list` shows)")
     parser.add_argument("--results", default=str(pipeline_run.RESULTS))
     args = parser.parse_args()
     if args.study and args.study not in STUDIES:
         raise SystemExit(f"unknown study {args.study!r}; allowed: {sorted(STUDIES)}")
     if args.action != "list" and not args.study:
         raise SystemExit(f"{args.action} needs a study; allowed: {sorted(STUDIES)}")
+    names = [run.name for run in STUDIES[args.study].runs] if args.study else []
+    unknown = [name for name in args.runs if name not in names]
+    if unknown or (args.runs and args.action != "run"):
+        raise SystemExit(f"--runs {unknown or args.runs}: only `run` takes --runs, with runs "
+                         f"of the study; allowed: {names}")
     results = pathlib.Path(args.results)
     if args.action == "list":
         for name in [args.study] if args.study else STUDIES:
@@ -455,7 +484,7 @@ def main() -> None:
     elif args.action == "run":
         deadline = time.monotonic() + args.budget_s
         # Every carried run first, finished ones and the reference run too: the
-        # variants start from the reference run's stages.
+        # variants start from the stages of the reference run or of another variant.
         study = STUDIES[args.study]
         for name in dict.fromkeys([study.reference.name, *(r.name for r in study.runs)]):
             carried = pathlib.Path(args.unpack_dir) / f"{name}.tgz"
@@ -465,7 +494,7 @@ def main() -> None:
         for run in sorted(study.runs, key=lambda r: r.name != study.reference.name):
             left = deadline - time.monotonic()
             started = pipeline_run.run_folder(run.name)
-            if ours(run, results) is not None or (
+            if (args.runs and run.name not in args.runs) or ours(run, results) is not None or (
                     args.until and started is not None
                     and pipeline.is_finished(started, args.until)):
                 continue
@@ -476,7 +505,7 @@ def main() -> None:
                 pipeline_run.check_saved_overrides(started, run.env, args.set)
             if started is not None:
                 pipeline_run.complete_shared(started)
-            start_from_reference(run, tuple(args.set), study.reference)
+            start_from_nearest(run, tuple(args.set), (study.reference, *study.runs))
             if not pipeline_run.advance(run.name, run.env, [*run.overrides, *args.set], left,
                                         tar, args.until):
                 break  # stopped by the budget: the next call resumes this run

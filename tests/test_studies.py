@@ -104,28 +104,28 @@ def test_a_variant_starts_from_a_copy_of_the_reference_stages(tmp_path, monkeypa
     monkeypatch.setattr(studies.pipeline_run, "RUNS", tmp_path)
     runs = {run.name: run for study in studies.STUDIES.values() for run in study.runs}
     variant = runs["table3_no_mmd"]
-    assert studies.start_from_reference(variant) is None  # no reference run yet
+    assert studies.start_from_nearest(variant) is None  # no reference run yet
     reference = pipeline.run_dir_for(config_lib.parse_overrides(
         ["env=halfcheetah", f"run_root={tmp_path / 'table1_halfcheetah'}"]))
     for stage in ("source", "authorized"):
         (reference / stage).mkdir()
         (reference / stage / "summary.json").write_text("{}")
-    assert studies.start_from_reference(variant) is None  # its randomization is unfinished
+    assert studies.start_from_nearest(variant) is None  # its randomization is unfinished
     (reference / "randomization").mkdir()
     (reference / "randomization" / "domains.json").write_text('{"complete": true}')
     saved = json.loads((reference / "config.json").read_text())
     (reference / "config.json").write_text(json.dumps({**saved, "seed": 5}))
     with pytest.raises(SystemExit, match="differently from table3_no_mmd in \\['seed'\\]"):
-        studies.start_from_reference(variant)
+        studies.start_from_nearest(variant)
     (reference / "config.json").write_text(json.dumps(saved))
-    run_dir = studies.start_from_reference(variant)
+    run_dir = studies.start_from_nearest(variant)
     assert sorted(p.name for p in run_dir.iterdir() if p.is_dir()) == [
         "authorized", "randomization", "source"]
     assert json.loads((run_dir / "config.json").read_text())["tcrl"]["use_mmd"] is False
     assert json.loads((run_dir / studies.pipeline_run.SHARED).read_text())["stages"] == [
         "source", "authorized", "randomization"]
     assert all(pipeline.is_finished(run_dir, s) for s in ("source", "authorized", "randomization"))
-    assert studies.start_from_reference(variant) is None  # started already: left as it is
+    assert studies.start_from_nearest(variant) is None  # started already: left as it is
 
 
 def test_settings_given_to_every_run_are_the_reference_runs_too(tmp_path, monkeypatch):
@@ -145,6 +145,51 @@ def test_settings_given_to_every_run_are_the_reference_runs_too(tmp_path, monkey
     (reference / "randomization").mkdir()
     (reference / "randomization" / "domains.json").write_text('{"complete": true}')
     with pytest.raises(SystemExit, match="in \\['checkpoint_env_state'\\]"):
-        studies.start_from_reference(variant)  # the call forgot the reference's settings
-    run_dir = studies.start_from_reference(variant, launch)
+        studies.start_from_nearest(variant)  # the call forgot the reference's settings
+    run_dir = studies.start_from_nearest(variant, launch)
     assert json.loads((run_dir / "config.json").read_text())["checkpoint_env_state"] is False
+
+
+def _finished_stages(run_dir: pathlib.Path, stages) -> None:
+    """Hand-made finished stages (`pipeline.is_finished` reads these markers)."""
+    for stage in stages:
+        (run_dir / stage).mkdir()
+        marker = "domains.json" if stage == "randomization" else "summary.json"
+        (run_dir / stage / marker).write_text('{"complete": true}' if marker == "domains.json"
+                                              else "{}")
+
+
+def test_a_variant_takes_the_stages_of_the_finished_variant_it_extends(tmp_path, monkeypatch):
+    """The log-std reset of the β = 1, η = 3e-4 hopper reading takes that reading's TCRL
+    stage once it is finished, the reference's first three stages before; a variant
+    never takes stages from one with an override it lacks."""
+    from tcrl_jax import pipeline
+
+    monkeypatch.setattr(studies.pipeline_run, "RUNS", tmp_path)
+    study = studies.STUDIES["readings_hopper_fast"]
+    runs = {run.name: run for run in study.runs}
+    reading = runs["readings_hopper_fast_beta_1_eta_3e-4"]
+    reset = runs["readings_hopper_fast_beta_1_eta_3e-4_reset_log_std"]
+    bases = (study.reference, *study.runs)
+    assert studies.shared_stages(reset, reading) == studies.STAGES[:4]
+    assert studies.shared_stages(reading, reset) == ()  # reset has an override reading lacks
+    assert studies.shared_stages(runs["readings_hopper_fast_beta_1"], reading) == ()
+    assert studies.nearest_base(reset, bases) is None  # nothing here yet
+
+    def folder(run):
+        return pipeline.run_dir_for(config_lib.parse_overrides(
+            [f"env={run.env}", f"run_root={tmp_path / run.name}", *run.overrides]))
+
+    _finished_stages(folder(study.reference), studies.STAGES[:3])
+    reading_dir = folder(reading)
+    _finished_stages(reading_dir, studies.STAGES[:3])
+    (reading_dir / "tcrl").mkdir()  # started, not finished
+    base, where, shared = studies.nearest_base(reset, bases)
+    assert (base, shared) == (study.reference, studies.STAGES[:3])
+    (reading_dir / "tcrl" / "summary.json").write_text("{}")
+    assert studies.nearest_base(reset, bases) == (reading, reading_dir, studies.STAGES[:4])
+    run_dir = studies.start_from_nearest(reset, (), bases)
+    assert json.loads((run_dir / studies.pipeline_run.SHARED).read_text()) == {
+        "from": str(reading_dir), "stages": list(studies.STAGES[:4])}
+    assert all(pipeline.is_finished(run_dir, s) for s in studies.STAGES[:4])
+    assert json.loads((run_dir / "config.json").read_text())["transfer"]["reset_log_std"] is True
