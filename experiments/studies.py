@@ -257,12 +257,12 @@ STUDIES = {
             _idp_cpu("reverse_optimizer_eta_3e-4_reset_log_std", "tcrl.reverse_optimizer=true",
                      "tcrl.eta=3e-4", ATTACK_CURVE, RESET_LOG_STD),
             # The reverse term kept off the log-std (tcrl.reverse_through_log_std), so
-            # that it acts through the state-dependent mean alone: η = 1e-3 attacked with
-            # the log-std reset and as saved, and the selective β = 1, η = 3e-4.
-            _idp_cpu("beta_1_eta_1e-3_detached_log_std_reset_log_std", "tcrl.beta=1",
-                     "tcrl.eta=1e-3", DETACHED_LOG_STD, ATTACK_CURVE, RESET_LOG_STD),
+            # that it acts through the state-dependent mean alone: η = 1e-3 attacked
+            # as saved and with the log-std reset, and the selective β = 1, η = 3e-4.
             _idp_cpu("beta_1_eta_1e-3_detached_log_std", "tcrl.beta=1", "tcrl.eta=1e-3",
                      DETACHED_LOG_STD, ATTACK_CURVE),
+            _idp_cpu("beta_1_eta_1e-3_detached_log_std_reset_log_std", "tcrl.beta=1",
+                     "tcrl.eta=1e-3", DETACHED_LOG_STD, ATTACK_CURVE, RESET_LOG_STD),
             _idp_cpu("beta_1_eta_3e-4_detached_log_std", "tcrl.beta=1", "tcrl.eta=3e-4",
                      DETACHED_LOG_STD, ATTACK_CURVE),
             # What survived that reset was a selective delay at a third of PPO's source

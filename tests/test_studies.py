@@ -193,3 +193,16 @@ def test_a_variant_takes_the_stages_of_the_finished_variant_it_extends(tmp_path,
         "from": str(reading_dir), "stages": list(studies.STAGES[:4])}
     assert all(pipeline.is_finished(run_dir, s) for s in studies.STAGES[:4])
     assert json.loads((run_dir / "config.json").read_text())["transfer"]["reset_log_std"] is True
+
+
+def test_a_run_comes_after_every_variant_it_can_take_stages_from():
+    """`run --unpack-dir` restores the carried runs in the study's order, and a run's
+    archive leaves out the stages it copied: the run it copied them from must be listed
+    before it. The reference run is restored first wherever it is listed, and on a tie
+    `nearest_base` takes it."""
+    for study in studies.STUDIES.values():
+        for index, run in enumerate(study.runs):
+            from_reference = len(studies.shared_stages(run, study.reference))
+            later = [other.name for other in study.runs[index + 1:]
+                     if len(studies.shared_stages(run, other)) > from_reference]
+            assert later == [], (run.name, later)
