@@ -11,9 +11,13 @@ freshly initialized policies: the cost does not depend on the weights. `--env-st
 each candidate's budget (default: the preset's T_threshold, the real sweep's; a GPU call
 uses less and projects). Per count it reports the sweep's wall seconds with compilation,
 the seconds per collect in steady state (from metrics.csv's `wall_s`: the rows after the
-first, whose chunk holds the compilation), and the wall time projected to the preset's
-T_threshold (the first chunk as measured, then the steady rate); and the ratios of each
-count to the first one. Writes bench_screening_<env>_<tag>.json after each count.
+first, whose chunk holds the compilation, up to the last full-length chunk), and the wall
+time projected to the preset's T_threshold (`projected_wall`: the first chunk as measured,
+then the steady rate, plus a recompilation where T_threshold ends in a shorter chunk); and
+the ratios of each count to the first one. Writes bench_screening_<env>_<tag>.json after
+each count. On one accelerator the evaluations run inside the chunks; where they run on
+their own (a CPU, several devices) the first one's compilation falls in the steady
+interval, so a CPU's numbers overstate the steady time.
 """
 
 from __future__ import annotations
@@ -37,13 +41,31 @@ from tcrl_jax.logging import WALL_KEY, read_metrics  # noqa: E402
 
 
 def steady_seconds_per_collect(rows: list[dict], steps_per_collect: int) -> float | None:
-    """Seconds per collect between the first logged chunk and the last (None with fewer
-    than two chunks); every seed's row of a chunk carries the same wall time."""
+    """Seconds per collect between the first logged chunk and the last full-length one
+    (None with fewer than two): a shorter last chunk is a program of another length, whose
+    compilation would count as steady time. Every seed's row of a chunk carries the same
+    wall time."""
     walls = {row["env_steps"]: row[WALL_KEY] for row in rows}
     steps = sorted(walls)
+    if len(steps) > 2 and steps[-1] - steps[-2] < steps[0]:
+        steps = steps[:-1]
     if len(steps) < 2:
         return None
     return (walls[steps[-1]] - walls[steps[0]]) / ((steps[-1] - steps[0]) / steps_per_collect)
+
+
+def projected_wall(first_env_steps: int, first_wall: float, steady: float,
+                   steps_per_collect: int, full_budget: int) -> float:
+    """The sweep's wall time at `full_budget` env steps per candidate: the first chunk as
+    measured, the rest at the steady rate, and, where the budget ends in a chunk shorter
+    than the first, that program's compilation again (taken as the first chunk's time
+    beyond its steady share: compilation and the first evaluation's)."""
+    per_chunk = first_env_steps // steps_per_collect
+    collects = full_budget // steps_per_collect
+    wall = first_wall + steady * (full_budget - first_env_steps) / steps_per_collect
+    if collects > per_chunk and collects % per_chunk:
+        wall += max(first_wall - steady * per_chunk, 0.0)
+    return wall
 
 
 def sweep_config(overrides: list[str], count: int, budget: int) -> config_lib.Config:
@@ -72,8 +94,8 @@ def measure(overrides: list[str], count: int, budget: int, full_budget: int) -> 
         _, rows = read_metrics(pathlib.Path(stage_dir) / "metrics.csv")
     steady = steady_seconds_per_collect(rows, spc)
     first = min(rows, key=lambda row: row["env_steps"])
-    projected = (None if steady is None else
-                 first[WALL_KEY] + steady * (full_budget - first["env_steps"]) / spc)
+    projected = (None if steady is None else projected_wall(
+        int(first["env_steps"]), first[WALL_KEY], steady, spc, full_budget))
     return {"candidates": count, "envs_per_candidate": config.env.num_source_envs,
             "env_steps_per_candidate": budget, "wall_s": round(wall, 2),
             "first_chunk_env_steps": int(first["env_steps"]),

@@ -101,8 +101,9 @@ def copy_stages(reference: pathlib.Path, run_dir: pathlib.Path, stages) -> None:
 
 def complete_shared(run_dir: pathlib.Path) -> None:
     """Copy in the stages `run_dir` shares (`shared_from`) that it does not hold, from
-    the reference run's folder (an unpacked archive leaves them out; a kill may have
-    stopped the first copy); SystemExit if the reference has not finished them here."""
+    the folder of the run it copied them from (an unpacked archive leaves them out; a
+    kill may have stopped the first copy); SystemExit if that run has not finished them
+    here."""
     reference, shared = shared_from(run_dir)
     missing = [stage for stage in shared if not (run_dir / stage).exists()]
     unfinished = [stage for stage in missing if not pipeline.is_finished(reference, stage)]

@@ -456,10 +456,10 @@ def main() -> None:
     parser.add_argument("--unpack-dir", default="")
     parser.add_argument("--until", default="", choices=("", "tcrl"),
                         help="advance each run only through its TCRL stage (variants whose "
-                             "earlier stages were copied from the reference run)")
+                             "earlier stages were copied from another run)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="settings added to every run (e.g. checkpoint_env_state=false)")
-    parser.add_argument("--runs", nargs="*", default=[], metavar="NAME",
+    parser.add_argument("--runs", nargs="+", default=[], metavar="NAME",
                         help="advance only these runs of the study (names as `list` shows)")
     parser.add_argument("--results", default=str(pipeline_run.RESULTS))
     args = parser.parse_args()
