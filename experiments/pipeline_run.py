@@ -46,14 +46,14 @@ sys.path.insert(0, str(ROOT))
 CHILD_ENV = dict(os.environ)
 os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
 
-from tcrl_jax import checkpoint, loop, pipeline  # noqa: E402
+from tcrl_jax import checkpoint, loop, pipeline, report  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 
 RUNS = ROOT / "experiments" / "runs"
 RESULTS = ROOT / "experiments" / "results"
 KEPT = ("report.md", "config.json", "provenance.json")
 PART_BYTES = 15 * 2**20
-SHARED = "shared_stages.json"  # the stages a run copied from another (studies.py)
+SHARED = report.SHARED_STAGES  # the stages a run copied from another (studies.py)
 
 
 def run_folder(name: str) -> pathlib.Path | None:

@@ -438,7 +438,11 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
         logger.close()
         ckpts.close()
     summary = summarize(evals, last_return, collects * schedule.steps_per_collect)
-    summary["wall_s_this_process"] = round(time.perf_counter() - started, 1)
+    this_process = time.perf_counter() - started
+    summary["wall_s_this_process"] = round(this_process, 1)
+    # Every process's time to the final evaluation's end (the last row's wall_s is taken
+    # before it): what the report's Stages section counts.
+    summary[WALL_KEY] = round(wall_before + this_process, 3)
     write_json(summary_path, summary)
     return summary
 

@@ -176,32 +176,48 @@ def _plot_maze(config: config_lib.Config, run_dir: pathlib.Path, out_dir: pathli
 
 
 STAGE_ORDER = ("source", "authorized", "randomization", "tcrl", "transfer")
+# The stages a run folder copied from another run, and from which (written by
+# experiments/studies.py for a study's variants): {"from": run folder, "stages": [...]}.
+SHARED_STAGES = "shared_stages.json"
+
+
+def _stage_order(run_dir: pathlib.Path, stage_dir: pathlib.Path) -> tuple:
+    """Pipeline order, and the screening's rounds by number (round10 after round2)."""
+    parts = stage_dir.relative_to(run_dir).parts
+    first = STAGE_ORDER.index(parts[0]) if parts[0] in STAGE_ORDER else len(STAGE_ORDER)
+    return first, [(int(part[5:]), "") if part[5:].isdigit() and part.startswith("round")
+                   else (-1, part) for part in parts]
 
 
 def stage_times(run_dir: pathlib.Path) -> list[dict[str, Any]]:
     """Each finished stage (a folder with a summary), in pipeline order: its agents, env
-    steps per agent, training seconds and env steps/s over all agents. The seconds are
-    metrics.csv's wall_s, over every process that ran the stage; a stage logged before
-    that column has only its last process's (`all_processes` false)."""
-    def order(path: pathlib.Path) -> tuple:
-        parts = path.relative_to(run_dir).parts
-        first = STAGE_ORDER.index(parts[0]) if parts[0] in STAGE_ORDER else len(STAGE_ORDER)
-        return first, parts
+    steps per agent, training seconds and env steps/s over all agents. The seconds count
+    every process that ran the stage (the summary's wall_s, to the final evaluation's end;
+    in a stage finished before that key, metrics.csv's last wall_s). A stage logged before
+    that column has only its last process's seconds (`all_processes` false) and no rate,
+    since its env steps may span several processes; a stage the run copied from another
+    (SHARED_STAGES) names that run (`copied_from`) and has no time or rate of this run's."""
+    shared_path = run_dir / SHARED_STAGES
+    shared = json.loads(shared_path.read_text()) if shared_path.exists() else {"stages": []}
     stages = []
-    for stage_dir in sorted((p.parent for p in run_dir.rglob(loop.SUMMARY)), key=order):
-        _, rows = read_metrics(stage_dir / "metrics.csv")
-        if not rows:
-            continue
+    for stage_dir in sorted((p.parent for p in run_dir.rglob(loop.SUMMARY)),
+                            key=lambda d: _stage_order(run_dir, d)):
+        name = "/".join(stage_dir.relative_to(run_dir).parts)
         summary = json.loads((stage_dir / loop.SUMMARY).read_text())
-        agents = sum(row["env_steps"] == rows[-1]["env_steps"] for row in rows)
-        wall = rows[-1].get(WALL_KEY)  # None in a stage logged before the column
+        _, rows = read_metrics(stage_dir / "metrics.csv")
+        agents = summary.get("num_seeds") or sum(row["env_steps"] == rows[-1]["env_steps"]
+                                                 for row in rows) or None
+        copied_from = (pathlib.Path(shared["from"]).parent.name
+                       if name.split("/")[0] in shared["stages"] else None)
+        wall = summary.get(WALL_KEY, rows[-1].get(WALL_KEY) if rows else None)
         all_processes = wall is not None
-        seconds = wall if all_processes else summary.get("wall_s_this_process")
-        stages.append({"stage": "/".join(stage_dir.relative_to(run_dir).parts),
-                       "agents": agents, "env_steps_per_agent": summary["env_steps"],
-                       "training_s": seconds, "all_processes": all_processes,
+        seconds = None if copied_from else (
+            wall if all_processes else summary.get("wall_s_this_process"))
+        stages.append({"stage": name, "agents": agents,
+                       "env_steps_per_agent": summary["env_steps"], "training_s": seconds,
+                       "all_processes": all_processes, "copied_from": copied_from,
                        "env_steps_per_s": agents * summary["env_steps"] / seconds
-                       if seconds else None})
+                       if seconds and agents and all_processes else None})
     return stages
 
 
@@ -212,13 +228,19 @@ def stage_table(stages: list[dict[str, Any]]) -> list[str]:
              "|---|---:|---:|---:|---:|"]
     for stage in stages:
         seconds = stage["training_s"]
-        time = "" if seconds is None else duration(seconds) + (
-            "" if stage["all_processes"] else " (last process)")
+        if stage.get("copied_from"):
+            time = f"copied from {stage['copied_from']}"
+        else:
+            time = "" if seconds is None else duration(seconds) + (
+                "" if stage["all_processes"] else " (last process)")
         rate = "" if stage["env_steps_per_s"] is None else f"{stage['env_steps_per_s']:,.0f}"
-        lines.append(f"| {stage['stage']} | {stage['agents']} | "
+        agents = "" if stage["agents"] is None else stage["agents"]
+        lines.append(f"| {stage['stage']} | {agents} | "
                      f"{stage['env_steps_per_agent']:,} | {time} | {rate} |")
     return lines + ["", "Training time includes compilation and evaluations; it leaves out "
-                    "the time between a stop and its resume.", ""]
+                    "the time between a stop and its resume. \"(last process)\": a stage "
+                    "logged before the wall clock was kept, whose other processes' time and "
+                    "rate are unknown.", ""]
 
 
 def write_maze_report(config: config_lib.Config, run_dir: pathlib.Path) -> dict:

@@ -118,6 +118,9 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypat
     walls = [float(r[logging.WALL_KEY]) for r in read_walled_rows(stopped)]
     assert walls[:2] == walls_before and walls_before[0] > 0
     assert all(b > a for a, b in zip(walls, walls[1:]))
+    # The summary's time counts both processes, to the final evaluation's end.
+    assert resumed[logging.WALL_KEY] >= walls[-1]
+    assert resumed[logging.WALL_KEY] > resumed["wall_s_this_process"] + walls_before[-1] - 0.1
     for key in ("final_eval_return_deterministic", "best_eval_return_stochastic",
                 "final_train_episode_return", "evaluations"):
         assert resumed[key] == through[key]

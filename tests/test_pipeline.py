@@ -477,7 +477,9 @@ def test_the_report_lists_each_stage_with_its_agents_steps_and_training_time(fin
         assert stage["env_steps_per_agent"] == summary["env_steps"]
         assert stage["agents"] == agents.get(stage["stage"],
                                              config.randomization.candidates_per_round)
-        assert stage["all_processes"] and stage["training_s"] > 0
+        # One process ran each stage: its time is that process's, to its end.
+        assert stage["all_processes"] and stage["copied_from"] is None
+        assert stage["training_s"] == pytest.approx(summary["wall_s_this_process"], abs=0.06)
         assert stage["env_steps_per_s"] == pytest.approx(
             stage["agents"] * stage["env_steps_per_agent"] / stage["training_s"])
     assert "## Stages" in (finished_run / "report.md").read_text()
@@ -495,7 +497,29 @@ def test_stage_times_of_a_stage_logged_before_the_wall_clock_column(tmp_path):
     source, tcrl = report.stage_times(tmp_path)
     assert (source["stage"], source["agents"], source["training_s"],
             source["all_processes"]) == ("source", 3, 12.5, False)
-    assert source["env_steps_per_s"] == pytest.approx(300 / 12.5)
+    # Its env steps may span processes whose time is unknown: no rate.
+    assert source["env_steps_per_s"] is None
     # The column's seconds (every process), not the summary's (the last process).
     assert (tcrl["agents"], tcrl["training_s"], tcrl["all_processes"]) == (2, 9.0, True)
-    assert "12 s (last process)" in "\n".join(report.stage_table([source, tcrl]))
+    assert tcrl["env_steps_per_s"] == pytest.approx(2 * 100 / 9.0)
+    assert "12 s (last process) |  |" in "\n".join(report.stage_table([source, tcrl]))
+
+
+def test_stage_times_name_copied_stages_and_order_rounds_by_number(tmp_path):
+    """A study variant's copied stages are not its cost; round10 comes after round2; a
+    summary's wall_s (to the final evaluation's end) is taken over the last row's."""
+    for stage in ("source", "randomization/round10", "randomization/round2", "tcrl"):
+        (tmp_path / stage).mkdir(parents=True)
+        (tmp_path / stage / "metrics.csv").write_text("env_steps,seed,wall_s\n100,0,4.0\n")
+        (tmp_path / stage / "summary.json").write_text(json.dumps(
+            {"env_steps": 100, "num_seeds": 1, "wall_s": 5.0, "wall_s_this_process": 5.0}))
+    (tmp_path / report.SHARED_STAGES).write_text(json.dumps(
+        {"from": "/elsewhere/table1_hopper_fast/hopper-tcrl-seed0x3-1", "stages": ["source"]}))
+    source, *rounds, tcrl = report.stage_times(tmp_path)
+    assert [r["stage"] for r in rounds] == ["randomization/round2", "randomization/round10"]
+    assert source["copied_from"] == "table1_hopper_fast"
+    assert source["training_s"] is None and source["env_steps_per_s"] is None
+    assert (tcrl["copied_from"], tcrl["training_s"], tcrl["env_steps_per_s"]) == (
+        None, 5.0, pytest.approx(20.0))
+    assert "| source | 1 | 100 | copied from table1_hopper_fast |  |" in "\n".join(
+        report.stage_table([source, tcrl]))
