@@ -117,12 +117,10 @@ def shared_from(run_dir: pathlib.Path) -> tuple[pathlib.Path, list[str]]:
     """The run folder whose stages `run_dir` copied (studies.py's variants) and which
     stages; (run_dir, []) when it shares none. Found by its name under RUNS, as the
     machine that copied them may keep runs elsewhere."""
-    path = run_dir / SHARED
-    if not path.exists():
+    reference, stages = report.copied_stages(run_dir)
+    if reference is None:
         return run_dir, []
-    recorded = json.loads(path.read_text())
-    reference = pathlib.Path(recorded["from"])
-    return RUNS / reference.parent.name / reference.name, list(recorded["stages"])
+    return RUNS / reference.parent.name / reference.name, stages
 
 
 def _left_out(run_dir: pathlib.Path) -> set[pathlib.Path]:

@@ -296,8 +296,7 @@ def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
     its overrides beyond `base`'s is read by (none for an override not listed, or when
     `base` has an override `run` lacks)."""
     own = [o for o in run.overrides if o not in base.overrides]
-    if (run == base or not own or run.env != base.env
-            or not set(base.overrides) <= set(run.overrides)):
+    if not own or run.env != base.env or not set(base.overrides) <= set(run.overrides):
         return ()
     firsts = []
     for override in own:
@@ -331,7 +330,7 @@ def nearest_base(run: Run, bases: tuple[Run, ...]) -> tuple[Run, pathlib.Path,
 
 
 def start_from_nearest(run: Run, launch: tuple[str, ...] = (),
-                         bases: tuple[Run, ...] = (CHEETAH,)) -> pathlib.Path | None:
+                       bases: tuple[Run, ...] = (CHEETAH,)) -> pathlib.Path | None:
     """Create `run`'s folder with the stages it shares copied from the nearest of
     `bases` (`nearest_base`), when one has finished them; None (nothing done) otherwise,
     or when `run` was started already. `launch` are the settings given to every run of

@@ -181,6 +181,16 @@ STAGE_ORDER = ("source", "authorized", "randomization", "tcrl", "transfer")
 SHARED_STAGES = "shared_stages.json"
 
 
+def copied_stages(run_dir: pathlib.Path) -> tuple[pathlib.Path | None, list[str]]:
+    """The run folder `run_dir` copied stages from, as recorded, and those stages;
+    (None, []) when it copied none."""
+    path = run_dir / SHARED_STAGES
+    if not path.exists():
+        return None, []
+    recorded = json.loads(path.read_text())
+    return pathlib.Path(recorded["from"]), list(recorded["stages"])
+
+
 def _stage_order(run_dir: pathlib.Path, stage_dir: pathlib.Path) -> tuple:
     """Pipeline order, and the screening's rounds by number (round10 after round2)."""
     parts = stage_dir.relative_to(run_dir).parts
@@ -197,8 +207,7 @@ def stage_times(run_dir: pathlib.Path) -> list[dict[str, Any]]:
     that column has only its last process's seconds (`all_processes` false) and no rate,
     since its env steps may span several processes; a stage the run copied from another
     (SHARED_STAGES) names that run (`copied_from`) and has no time or rate of this run's."""
-    shared_path = run_dir / SHARED_STAGES
-    shared = json.loads(shared_path.read_text()) if shared_path.exists() else {"stages": []}
+    copied_from_run, copied = copied_stages(run_dir)
     stages = []
     for stage_dir in sorted((p.parent for p in run_dir.rglob(loop.SUMMARY)),
                             key=lambda d: _stage_order(run_dir, d)):
@@ -207,8 +216,7 @@ def stage_times(run_dir: pathlib.Path) -> list[dict[str, Any]]:
         _, rows = read_metrics(stage_dir / "metrics.csv")
         agents = summary.get("num_seeds") or sum(row["env_steps"] == rows[-1]["env_steps"]
                                                  for row in rows) or None
-        copied_from = (pathlib.Path(shared["from"]).parent.name
-                       if name.split("/")[0] in shared["stages"] else None)
+        copied_from = copied_from_run.parent.name if name.split("/")[0] in copied else None
         wall = summary.get(WALL_KEY, rows[-1].get(WALL_KEY) if rows else None)
         all_processes = wall is not None
         seconds = None if copied_from else (
@@ -228,7 +236,7 @@ def stage_table(stages: list[dict[str, Any]]) -> list[str]:
              "|---|---:|---:|---:|---:|"]
     for stage in stages:
         seconds = stage["training_s"]
-        if stage.get("copied_from"):
+        if stage["copied_from"]:
             time = f"copied from {stage['copied_from']}"
         else:
             time = "" if seconds is None else duration(seconds) + (
