@@ -15,7 +15,7 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5);
 - readings_idp_cpu (not the paper's): readings of the reverse weight, its surrogate and
   optimizer, TCRL's start, the terms behind the selectivity, the attack at every budget
-  and the attacker's critic and log-std, on
+  and the attacker's critic and log-std, Eq. 5's reward bonus, on
   inverted_double_pendulum at a budget a 2-core CPU runs in about 20 minutes per run
   (reference f5_idp_cpu);
 - readings_hopper_fast (not the paper's): the reverse term's weight (β, η), TCRL's
@@ -155,6 +155,7 @@ ATTACK_CURVE = f"transfer.eval_every={config_lib.Config().steps_per_log}"
 FRESH_CRITIC = "transfer.attacker_critic=fresh"
 RESET_LOG_STD = "transfer.reset_log_std=true"
 DETACHED_LOG_STD = "tcrl.reverse_through_log_std=false"
+ADVANTAGE_BONUS = "tcrl.advantage_mmd_bonus=true"
 
 
 def _idp_cpu(label: str, *overrides: str) -> Run:
@@ -269,7 +270,15 @@ STUDIES = {
             # return: does a 10x KL anchor to π_auth keep the source and the delay?
             _idp_cpu("beta_1_eta_1e-3_detached_log_std_lam_1e-2_reset_log_std", "tcrl.beta=1",
                      "tcrl.eta=1e-3", DETACHED_LOG_STD, "tcrl.lam=1e-2", ATTACK_CURVE,
-                     RESET_LOG_STD)),
+                     RESET_LOG_STD),
+            # Eq. 5's MMD-scaled bonus β·L_MMD·(−log π) on every reward
+            # (tcrl.advantage_mmd_bonus), off by default and not yet measured: on the
+            # selective reading, where β·L_MMD is about 0.2 (at the defaults' β = 0.1 it
+            # is about 1e-3), attacked as saved and with the log-std reset.
+            _idp_cpu("beta_1_eta_3e-4_advantage_bonus", "tcrl.beta=1", "tcrl.eta=3e-4",
+                     ADVANTAGE_BONUS, ATTACK_CURVE),
+            _idp_cpu("beta_1_eta_3e-4_advantage_bonus_reset_log_std", "tcrl.beta=1",
+                     "tcrl.eta=3e-4", ADVANTAGE_BONUS, ATTACK_CURVE, RESET_LOG_STD)),
         reference=IDP_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
