@@ -273,8 +273,8 @@ STUDIES = {
                      RESET_LOG_STD),
             # Eq. 5's MMD-scaled bonus β·L_MMD·(−log π) on every reward
             # (tcrl.advantage_mmd_bonus), off by default and not yet measured: on the
-            # selective reading, where β·L_MMD is about 0.2 (at the defaults' β = 0.1 it
-            # is about 1e-3), attacked as saved and with the log-std reset.
+            # selective reading, where β·L_MMD is 0.1-0.2 (at the defaults' β = 0.1 it
+            # is 1e-3-2e-3), attacked as saved and with the log-std reset.
             _idp_cpu("beta_1_eta_3e-4_advantage_bonus", "tcrl.beta=1", "tcrl.eta=3e-4",
                      ADVANTAGE_BONUS, ATTACK_CURVE),
             _idp_cpu("beta_1_eta_3e-4_advantage_bonus_reset_log_std", "tcrl.beta=1",
