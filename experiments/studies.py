@@ -57,10 +57,9 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import pipeline_run  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
-from tcrl_jax import pipeline  # noqa: E402
+from tcrl_jax import pipeline, report  # noqa: E402
 from tcrl_jax.config import DomainConfig, RandomizationConfig  # noqa: E402
 from tcrl_jax.logging import write_json  # noqa: E402
-from tcrl_jax.report import invocation_summary  # noqa: E402
 from tcrl_jax.tcrl.trainer import TCRLConfig  # noqa: E402
 
 
@@ -363,7 +362,7 @@ def start_from_nearest(run: Run, launch: tuple[str, ...] = (),
     run_dir = pipeline.run_dir_for(config)
     # Recorded first: a kill mid-copy leaves a run whose next call copies the rest
     # (complete_shared), not one that trains those stages anew.
-    write_json(run_dir / pipeline_run.SHARED, {"from": str(reference), "stages": shared})
+    report.record_copied_stages(run_dir, reference, shared)
     pipeline_run.complete_shared(run_dir)
     print(f"# {run.name}: stages {', '.join(shared)} copied from {reference}")
     return run_dir
@@ -390,7 +389,7 @@ def ours(run: Run, results: pathlib.Path) -> dict | None:
 def ran_with(raw: dict) -> dict:
     """Commit(s), device(s) and last date of a report's invocations (`invocations`,
     or, in reports written before it, the last invocation alone)."""
-    summary = invocation_summary(raw.get("invocations", [raw["provenance"]]))
+    summary = report.invocation_summary(raw.get("invocations", [raw["provenance"]]))
     return {"commit": ", ".join(map(str, summary["commits"])),
             "device": ", ".join(map(str, summary["devices"])), "date": summary["last_date"]}
 

@@ -181,6 +181,13 @@ STAGE_ORDER = ("source", "authorized", "randomization", "tcrl", "transfer")
 SHARED_STAGES = "shared_stages.json"
 
 
+def record_copied_stages(run_dir: pathlib.Path, source: pathlib.Path,
+                         stages: tuple[str, ...] | list[str]) -> None:
+    """Record that `run_dir` takes `stages` from the run folder `source` (read back by
+    `copied_stages`)."""
+    write_json(run_dir / SHARED_STAGES, {"from": str(source), "stages": list(stages)})
+
+
 def copied_stages(run_dir: pathlib.Path) -> tuple[pathlib.Path | None, list[str]]:
     """The run folder `run_dir` copied stages from, as recorded, and those stages;
     (None, []) when it copied none."""
@@ -214,8 +221,7 @@ def stage_times(run_dir: pathlib.Path) -> list[dict[str, Any]]:
         name = "/".join(stage_dir.relative_to(run_dir).parts)
         summary = json.loads((stage_dir / loop.SUMMARY).read_text())
         _, rows = read_metrics(stage_dir / "metrics.csv")
-        agents = summary.get("num_seeds") or sum(row["env_steps"] == rows[-1]["env_steps"]
-                                                 for row in rows) or None
+        agents = summary["num_seeds"]
         copied_from = copied_from_run.parent.name if name.split("/")[0] in copied else None
         wall = summary.get(WALL_KEY, rows[-1].get(WALL_KEY) if rows else None)
         all_processes = wall is not None
@@ -225,7 +231,7 @@ def stage_times(run_dir: pathlib.Path) -> list[dict[str, Any]]:
                        "env_steps_per_agent": summary["env_steps"], "training_s": seconds,
                        "all_processes": all_processes, "copied_from": copied_from,
                        "env_steps_per_s": agents * summary["env_steps"] / seconds
-                       if seconds and agents and all_processes else None})
+                       if seconds and all_processes else None})
     return stages
 
 
@@ -242,8 +248,7 @@ def stage_table(stages: list[dict[str, Any]]) -> list[str]:
             time = "" if seconds is None else duration(seconds) + (
                 "" if stage["all_processes"] else " (last process)")
         rate = "" if stage["env_steps_per_s"] is None else f"{stage['env_steps_per_s']:,.0f}"
-        agents = "" if stage["agents"] is None else stage["agents"]
-        lines.append(f"| {stage['stage']} | {agents} | "
+        lines.append(f"| {stage['stage']} | {stage['agents']} | "
                      f"{stage['env_steps_per_agent']:,} | {time} | {rate} |")
     return lines + ["", "Training time includes compilation and evaluations; it leaves out "
                     "the time between a stop and its resume. \"(last process)\": a stage "

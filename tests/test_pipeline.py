@@ -486,14 +486,14 @@ def test_the_report_lists_each_stage_with_its_agents_steps_and_training_time(fin
 
 
 def test_stage_times_of_a_stage_logged_before_the_wall_clock_column(tmp_path):
-    for stage, header, rows, wall in (
+    for stage, header, rows, seeds, wall in (
             ("tcrl", "env_steps,seed,wall_s", ["50,0,4.0", "50,1,4.0", "100,0,9.0",
-                                               "100,1,9.0"], 30.0),
-            ("source", "env_steps,seed", ["100,0", "100,1", "100,2"], 12.5)):
+                                               "100,1,9.0"], 2, 30.0),
+            ("source", "env_steps,seed", ["100,0", "100,1", "100,2"], 3, 12.5)):
         (tmp_path / stage).mkdir()
         (tmp_path / stage / "metrics.csv").write_text("\n".join([header, *rows]) + "\n")
         (tmp_path / stage / "summary.json").write_text(json.dumps(
-            {"env_steps": 100, "wall_s_this_process": wall}))
+            {"env_steps": 100, "num_seeds": seeds, "wall_s_this_process": wall}))
     source, tcrl = report.stage_times(tmp_path)
     assert (source["stage"], source["agents"], source["training_s"],
             source["all_processes"]) == ("source", 3, 12.5, False)
