@@ -316,10 +316,12 @@ def check_saved_overrides(run_dir: pathlib.Path, env: str, overrides: list[str])
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--name", required=True)
-    parser.add_argument("--env", default="hopper")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--budget-s", type=float, default=540)
+    parser.add_argument("--name", required=True, help="the run folder experiments/runs/NAME")
+    parser.add_argument("--env", default="hopper", help="the robot (default: %(default)s)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="overrides, as `python -m tcrl_jax.train` takes them")
+    parser.add_argument("--budget-s", type=float, default=540,
+                        help="seconds this call may take; a stopped run resumes next time")
     parser.add_argument("--tar", default="", help="pack the run folder into this .tgz")
     parser.add_argument("--unpack", default="",
                         help="first restore the run folder from this --tar archive (or its parts)")

@@ -2,7 +2,7 @@
 
     python experiments/studies.py list [STUDY]
     python experiments/studies.py run STUDY [--budget-s 540] [--tar-dir DIR] [--unpack-dir DIR]
-        [--until tcrl] [--set key=value ...]
+        [--until tcrl] [--set key=value ...] [--runs NAME ...]
     python experiments/studies.py table STUDY [--results experiments/results]
 
 A study is a list of runs, each one `experiments/pipeline_run.py` run
@@ -457,10 +457,13 @@ def markdown(result: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("action", choices=("list", "run", "table"))
-    parser.add_argument("study", nargs="?", default="")
-    parser.add_argument("--budget-s", type=float, default=540)
-    parser.add_argument("--tar-dir", default="")
-    parser.add_argument("--unpack-dir", default="")
+    parser.add_argument("study", nargs="?", default="", help=f"one of {', '.join(STUDIES)}")
+    parser.add_argument("--budget-s", type=float, default=540,
+                        help="seconds `run` may take; a run it stops resumes next time")
+    parser.add_argument("--tar-dir", default="",
+                        help="pack each run folder `run` touched into DIR/<name>.tgz")
+    parser.add_argument("--unpack-dir", default="",
+                        help="first restore each run folder from DIR/<name>.tgz where it exists")
     parser.add_argument("--until", default="", choices=("", "tcrl"),
                         help="advance each run only through its TCRL stage (variants whose "
                              "earlier stages were copied from another run)")
@@ -468,7 +471,8 @@ def main() -> None:
                         help="settings added to every run (e.g. checkpoint_env_state=false)")
     parser.add_argument("--runs", nargs="+", default=[], metavar="NAME",
                         help="advance only these runs of the study (names as `list` shows)")
-    parser.add_argument("--results", default=str(pipeline_run.RESULTS))
+    parser.add_argument("--results", default=str(pipeline_run.RESULTS),
+                        help="where the runs' collected reports are (default: %(default)s)")
     args = parser.parse_args()
     if args.study and args.study not in STUDIES:
         raise SystemExit(f"unknown study {args.study!r}; allowed: {sorted(STUDIES)}")
