@@ -1,5 +1,6 @@
 """Domain batches: MuJoCo's own compiler is the reference for every changed field."""
 
+import warnings
 import xml.etree.ElementTree as ElementTree
 
 import mujoco
@@ -32,6 +33,34 @@ def test_geometry_change_matches_mujoco_compiling_the_edited_xml():
     # brax's own copies of mass and inertia follow
     np.testing.assert_allclose(np.asarray(thick.link.inertia.mass), reference.body_mass[1:],
                                rtol=1e-5)
+
+
+def _capsule_volume(radius: float, half_length: float) -> float:
+    return np.pi * radius ** 2 * 2 * half_length + 4 / 3 * np.pi * radius ** 3
+
+
+def test_halfcheetah_total_mass_is_the_sources_and_thicker_limbs_weigh_more():
+    """brax's half_cheetah.xml sets its total mass to 14 (a compiler attribute MuJoCo
+    deprecates): the source domain must equal MuJoCo's compile of that XML, and a thicker
+    torso must add mass at the source's density rather than take it from the legs."""
+    reference = mujoco.MjModel.from_xml_string(physics._source_xml("halfcheetah"))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*settotalmass")  # none from our compile
+        source = physics.compile_domain(Domain("halfcheetah"))
+        thick = physics.compile_domain(Domain.parse("halfcheetah", "size.torso=0.092"))
+    for field in ("body_mass", "body_inertia", "body_subtreemass", "body_invweight0",
+                  "dof_invweight0", "dof_M0"):
+        np.testing.assert_allclose(getattr(source, field), getattr(reference, field),
+                                   rtol=1e-9, atol=1e-12, err_msg=field)
+    torso_body = reference.body("torso").id
+    np.testing.assert_allclose(np.delete(thick.body_mass, torso_body),
+                               np.delete(reference.body_mass, torso_body), rtol=1e-9)
+    # the torso body holds the torso and head capsules; only the torso's radius doubles
+    torso, head = (reference.geom(name).id for name in ("torso", "head"))
+    volume = {g: _capsule_volume(*reference.geom_size[g][:2]) for g in (torso, head)}
+    thick_volume = _capsule_volume(0.092, reference.geom_size[torso][1]) + volume[head]
+    np.testing.assert_allclose(thick.body_mass[torso_body] / reference.body_mass[torso_body],
+                               thick_volume / (volume[torso] + volume[head]), rtol=1e-9)
 
 
 def test_scales_apply_to_compiled_fields_and_derived_constants():

@@ -41,16 +41,36 @@ _ASSET = {"hopper": "hopper.xml", "halfcheetah": "half_cheetah.xml", "ant": "ant
           "inverted_double_pendulum": "inverted_double_pendulum.xml"}
 
 
+def _source_spec(robot: str) -> tuple[mujoco.MjSpec, float]:
+    """A fresh spec of the robot with the compiler's `settotalmass` cleared, and the total
+    mass it asked for (<= 0: none). Under the attribute a thicker limb would keep the total
+    and lighten every other body (halfcheetah's legs would halve with a doubled torso), and
+    MuJoCo deprecates it; `_density_scale` applies it once, at the source's geometry."""
+    spec = mujoco.MjSpec.from_string(_source_xml(robot))
+    total_mass = spec.compiler.settotalmass
+    spec.compiler.settotalmass = -1.0
+    return spec, total_mass
+
+
+@functools.lru_cache(maxsize=None)
+def _density_scale(robot: str) -> float:
+    """The factor `settotalmass` gives the source's masses and inertias (1 without it),
+    the same for every domain, so the densities are the source's."""
+    spec, total_mass = _source_spec(robot)
+    return total_mass / float(spec.compile().body_mass.sum()) if total_mass > 0 else 1.0
+
+
 def compile_domain(domain: Domain) -> mujoco.MjModel:
-    """MuJoCo's compiled model of `domain` (radii via MjSpec, then scales, then
-    `mj_setConst`)."""
-    spec = mujoco.MjSpec.from_string(_source_xml(domain.robot))
+    """MuJoCo's compiled model of `domain` (radii via MjSpec at the source's densities,
+    then scales, then `mj_setConst`)."""
+    spec, _ = _source_spec(domain.robot)
     for name, radius in domain.size.items():
         spec.geom(name).size[0] = radius
     model = spec.compile()
     params = domains_lib.to_params(domain)
-    model.body_mass[:] *= params.mass
-    model.body_inertia[:] *= params.inertia[:, None]
+    density = _density_scale(domain.robot)
+    model.body_mass[:] *= density * params.mass
+    model.body_inertia[:] *= density * params.inertia[:, None]
     model.geom_friction[:, 0] *= params.friction
     model.dof_damping[:] *= params.damping
     mujoco.mj_setConst(model, mujoco.MjData(model))
