@@ -191,7 +191,8 @@ class PPO(Trainer):
         return obs_stats.normalize(obs) if self.config.normalize_observations else obs
 
     def policy(self, params, obs_stats: RunningStats, deterministic: bool = False):
-        """(obs, key) -> action in [-1, 1] (the sampled action is clipped, as Tianshou)."""
+        """(obs, key) -> action: the mean clipped to [-1, 1], or an unclipped sample (MuJoCo
+        clamps it to the actuators' ctrlrange)."""
 
         def act(obs, key):
             mean, log_std, _ = self.actor.apply(params["actor"], self.normalize(obs_stats, obs))

@@ -31,6 +31,12 @@ def check_readings(tcrl: TCRLConfig) -> None:
     if not tcrl.reverse_through_log_std:
         raise ValueError("tcrl.reverse_through_log_std=false is for the PPO version; "
                          "TCRL-DQN's policy has no log-std")
+    if tcrl.advantage_mmd_bonus:
+        raise ValueError("tcrl.advantage_mmd_bonus=true is for the PPO version; TCRL-DQN "
+                         "has no advantages (its targets are TD targets)")
+    if tcrl.mmd_samples != TCRLConfig.mmd_samples:
+        raise ValueError(f"tcrl.mmd_samples={tcrl.mmd_samples} is for the PPO version; "
+                         "TCRL-DQN's MMD uses each replay batch whole (dqn.batch_size)")
 
 
 @struct.dataclass
