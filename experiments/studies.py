@@ -20,7 +20,9 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
   (reference f5_idp_cpu);
 - readings_hopper_fast (not the paper's): the reverse term's weight (β, η), TCRL's
   start (tcrl.start=source) and the KL term on the finished fast-preset hopper run (restore it with --unpack-dir
-  experiments/carry), which is that study's reference.
+  experiments/carry), which is that study's reference;
+- readings_hopper_cpu (not the paper's): which TCRL term stalls the source return on
+  hopper at the paper's preset and a CPU budget (reference hopper_cpu_400k).
 Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
 starts from a copy of the reference run's stages that its overrides do not touch
@@ -161,6 +163,20 @@ def _idp_cpu(label: str, *overrides: str) -> Run:
     return _reading(IDP_CPU, "readings_idp_cpu", label, *overrides)
 
 
+# Hopper at the paper's preset (32 + 32 envs, Tianshou's minibatch of 64) and a CPU
+# budget: 400K source env steps per seed, where PPO reaches about 2,300 (the paper's 3M
+# would take a 2-core CPU most of a day for the whole pipeline; this one about 75 min). Its
+# defaults' TCRL stage stalled at a sixth of PPO's source return with the entropy
+# collapsed, unlike the fast preset's (RESULTS.md): which term does it? Not the paper's budget.
+HOPPER_CPU = Run("hopper_cpu_400k", "hopper",
+                 ("ppo.total_env_steps=400000", "authorized_env_steps=80000",
+                  "transfer.eval_every=49152"))
+
+
+def _hopper_cpu(label: str, *overrides: str) -> Run:
+    return _reading(HOPPER_CPU, "readings_hopper_cpu", label, *overrides)
+
+
 _THRESHOLD = RandomizationConfig().threshold_fraction
 STUDIES = {
     "table1": Study("Table 1: transfer on three robots", TABLE1),
@@ -279,6 +295,18 @@ STUDIES = {
             _idp_cpu("beta_1_eta_3e-4_advantage_bonus_reset_log_std", "tcrl.beta=1",
                      "tcrl.eta=3e-4", ADVANTAGE_BONUS, ATTACK_CURVE, RESET_LOG_STD)),
         reference=IDP_CPU),
+    "readings_hopper_cpu": Study(
+        "What stalls TCRL's source return on hopper at the paper's preset, at a CPU budget", (
+            HOPPER_CPU,
+            # One term off at a time: Eq. 2's reverse term, whose minimization the clip
+            # does not bound; the +L_MMD bonus (0.1-0.45 here, above the source
+            # objective); the KL term.
+            _hopper_cpu("no_reverse", "tcrl.use_reverse=false"),
+            _hopper_cpu("no_bonus", "tcrl.mmd_bonus=0"),
+            _hopper_cpu("no_kl", "tcrl.use_kl=false"),
+            # The reverse term bounded by the clip (PPO on the negated advantages).
+            _hopper_cpu("negated_advantage", "tcrl.reverse_surrogate=negated_advantage")),
+        reference=HOPPER_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
            for name, study in STUDIES.items()}

@@ -24,7 +24,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 5
 
 
 def test_halved_perturbation_halves_each_range():
@@ -86,7 +86,7 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
     assert studies.shared_stages(runs["readings_idp_cpu_beta_1_eta_3e-4_attack_curve"],
                                  idp) == three  # the earliest stage its overrides reach
     # A study with its own reference: the overrides it shares with it are not its own.
-    readings = ("readings_hopper_fast", "readings_idp_cpu")
+    readings = ("readings_hopper_fast", "readings_idp_cpu", "readings_hopper_cpu")
     assert all(studies.STUDIES[name].reference == studies.CHEETAH
                for name in studies.STUDIES if name not in readings)
     for name in readings:
