@@ -247,38 +247,59 @@ CPU_RATES: dict[str, tuple[int, int]] = {
     "humanoid": (3_800, 85), "walker2d": (2_500, 65), "halfcheetah": (1_100, 65)}
 
 
-def planned_env_steps(config: config_lib.Config) -> dict[str, int]:
-    """The env steps each stage of `algo` will run (screening: its first round)."""
+def planned_stages(config: config_lib.Config) -> dict[str, tuple[int, int]]:
+    """Each stage of `algo`: the agents it trains at once and the env steps each runs
+    (screening: its first round)."""
     seeds, total = config.seeds, config.ppo.total_env_steps
-    planned = {"source": seeds * total}
+    planned = {"source": (seeds, total)}
     if config.algo == "tcrl":
-        planned["authorized"] = config.authorized_env_steps
+        planned["authorized"] = (1, config.authorized_env_steps)
         if config.unauthorized_domains() is None and config.randomization.filter:
-            planned["randomization"] = (config.randomization.candidates_per_round
-                                        * randomization.threshold_steps(config))
-        planned["tcrl"] = seeds * 2 * total
+            planned["randomization"] = (config.randomization.candidates_per_round,
+                                        randomization.threshold_steps(config))
+        planned["tcrl"] = (seeds, 2 * total)
         from tcrl_jax.transfer import GROUPS, STARTS
 
-        planned["transfer"] = len(STARTS) * len(GROUPS) * seeds * config.transfer.budget(
-            config.ppo)
+        planned["transfer"] = (len(STARTS) * len(GROUPS) * seeds,
+                               config.transfer.budget(config.ppo))
     return planned
+
+
+def planned_env_steps(config: config_lib.Config) -> dict[str, int]:
+    """The env steps each stage of `algo` will run, over all its agents."""
+    return {name: agents * steps for name, (agents, steps) in planned_stages(config).items()}
+
+
+def checkpointed_steps(run_dir: pathlib.Path, stage: str) -> int:
+    """The env steps per agent of `stage`'s latest complete checkpoint in `run_dir` (0 if
+    none; screening: its first round). Orbax names a step's folder by the step once it
+    is complete, so only all-digit names count."""
+    folder = run_dir / stage / ("round0" if stage == "randomization" else "") / "checkpoints"
+    steps = [int(path.name) for path in folder.glob("*") if path.name.isdigit()]
+    return max(steps, default=0)
 
 
 def cpu_notice(config: config_lib.Config, stages: Sequence[str],
                run_dir: pathlib.Path) -> str | None:
-    """What the `stages` still unfinished in `run_dir` will cost without an accelerator,
-    and how to get a result in minutes (None for env=maze, a minute on a CPU, or when
-    nothing is left to train)."""
+    """What the `stages` still unfinished in `run_dir` will cost without an accelerator
+    (a stage stopped midway: from its last checkpoint), and how to get a result in
+    minutes (None for env=maze, a minute on a CPU, or when nothing is left to train)."""
     if jax.default_backend() != "cpu" or config.preset == "smoke" \
             or config.env.name == config_lib.MAZE:
         return None
-    planned = planned_env_steps(config)
+    planned = planned_stages(config)
     left = [name for name in stages if name in planned and not is_finished(run_dir, name)]
     if not left:
         return None
-    steps = sum(planned[name] for name in left)
+    steps, names = 0, []
+    for name in left:
+        agents, each = planned[name]
+        done = min(checkpointed_steps(run_dir, name), each)
+        steps += agents * (each - done)
+        names.append(f"{name} from its checkpoint at {done:,} of {each:,} env steps per "
+                     "agent" if done else name)
     rate, compile_s = CPU_RATES[config.env.name]
-    which = "" if len(left) == len(planned) else f" in its unfinished stages ({', '.join(left)})"
+    which = "" if names == list(planned) else f" in its unfinished stages ({', '.join(names)})"
     return (f"# no accelerator: preset={config.preset} runs {steps:,} env steps{which}, about "
             f"{duration(len(left) * compile_s + steps / rate)} on a 2-core CPU "
             f"({config.env.name}: ~{rate:,} env steps/s and ~{compile_s} s of compilation "

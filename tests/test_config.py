@@ -210,3 +210,11 @@ def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
     assert f"runs {planned['tcrl']:,} env steps in its unfinished stages (tcrl)" in \
         pipeline.cpu_notice(config, ["tcrl"], tmp_path)  # stage=tcrl
     assert pipeline.cpu_notice(config, ["source", "report"], tmp_path) is None
+    # A stage stopped midway costs what its last complete checkpoint leaves; orbax's
+    # temporary folder of a save cut short does not count.
+    seeds, each = pipeline.planned_stages(config)["tcrl"]
+    (tmp_path / "tcrl" / "checkpoints" / "12288").mkdir(parents=True)
+    (tmp_path / "tcrl" / "checkpoints" / "24576.orbax-checkpoint-tmp-1").mkdir()
+    assert (f"runs {seeds * (each - 12288):,} env steps in its unfinished stages (tcrl from "
+            f"its checkpoint at 12,288 of {each:,} env steps per agent)") in \
+        pipeline.cpu_notice(config, ["tcrl"], tmp_path)
