@@ -304,6 +304,11 @@ STUDIES = {
             _hopper_cpu("no_reverse", "tcrl.use_reverse=false"),
             _hopper_cpu("no_bonus", "tcrl.mmd_bonus=0"),
             _hopper_cpu("no_kl", "tcrl.use_kl=false"),
+            # The KL term weighed most (no_kl: 0.60 of PPO's source): with it off, the
+            # reverse term or the bonus off too, and TCRL started from the source policy.
+            _hopper_cpu("no_kl_no_reverse", "tcrl.use_kl=false", "tcrl.use_reverse=false"),
+            _hopper_cpu("no_kl_no_bonus", "tcrl.use_kl=false", "tcrl.mmd_bonus=0"),
+            _hopper_cpu("start_source", "tcrl.start=source"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", "tcrl.reverse_surrogate=negated_advantage")),
         reference=HOPPER_CPU),
