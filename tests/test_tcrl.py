@@ -146,6 +146,54 @@ def test_tcrl_loss_is_the_sum_of_its_terms_and_each_switch_removes_exactly_one()
     np.testing.assert_allclose(float(loss), expected() - 2e-3 * t["kl"], rtol=1e-4, atol=1e-6)
 
 
+def test_a_per_group_critic_fits_each_group_to_its_own_returns_and_stays_out_of_the_policy():
+    from tcrl_jax.tcrl.trainer import UNAUTHORIZED_CRITIC, TCRLState
+
+    mb = tiny_minibatch()
+    shared, per_group = tiny_tcrl(), tiny_tcrl(critic="per_group")
+    params = per_group.training_params(tiny_params(shared))
+    assert params[UNAUTHORIZED_CRITIC] is params["critic"]  # starts as the policy's copy
+    params[UNAUTHORIZED_CRITIC] = jax.tree.map(lambda x: x * 3 + 0.1, params["critic"])
+    t = separately_computed_terms(shared, params, mb)
+    critic_u = np.asarray(per_group.critic.apply(params[UNAUTHORIZED_CRITIC],
+                                                 mb["unauthorized"]["obs"]))
+    value_u = ((np.asarray(mb["unauthorized"]["return"]) - critic_u) ** 2).mean()
+    shared_loss, _ = shared.loss(params, mb)
+    loss, _ = per_group.loss(params, mb)
+    np.testing.assert_allclose(float(loss), float(shared_loss) + 0.25 * 0.5 * (
+        value_u - t["value_unauthorized"]), rtol=1e-5, atol=1e-6)
+
+    # The unauthorized returns move the shared critic, and only the second critic here.
+    other = {**mb, "unauthorized": {**mb["unauthorized"],
+                                    "return": mb["unauthorized"]["return"] + 5.0}}
+
+    def critic_gradients(tcrl, batch):
+        grads, _ = jax.grad(tcrl.loss, has_aux=True)(params, batch)
+        return grads["critic"], grads.get(UNAUTHORIZED_CRITIC)
+
+    def same(a, b):
+        return all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+    assert not same(critic_gradients(shared, mb)[0], critic_gradients(shared, other)[0])
+    (source_grad, unauth_grad), (source_other, unauth_other) = (
+        critic_gradients(per_group, mb), critic_gradients(per_group, other))
+    assert same(source_grad, source_other) and not same(unauth_grad, unauth_other)
+
+    # Rollout values [T, envs]: the first 2 envs (source) from the policy's critic.
+    obs = jnp.asarray(np.random.default_rng(1).normal(size=(5, 4, 3)), jnp.float32)
+    values = per_group.values(params, obs)
+    np.testing.assert_allclose(values[:, :2], shared.critic.apply(params["critic"], obs[:, :2]),
+                               rtol=1e-6)
+    np.testing.assert_allclose(values[:, 2:], shared.critic.apply(params[UNAUTHORIZED_CRITIC],
+                                                                  obs[:, 2:]), rtol=1e-6)
+    assert not np.allclose(values[:, 2:], shared.values(params, obs)[:, 2:])
+
+    # A saved policy is PPO's shape: the transfer attack and tcrl.start load it as PPO's.
+    state = TCRLState(params, None, None, None, None, None, None, None)
+    assert jax.tree.structure(state.policy()["params"]) == jax.tree.structure(
+        per_group.policy_template()["params"])
+
+
 def test_mmd_samples_computes_the_mmd_on_the_first_rows_of_each_group():
     mb = tiny_minibatch()
     params = tiny_params(tiny_tcrl())
@@ -308,6 +356,7 @@ def test_the_reverse_optimizer_steps_on_the_loss_without_the_reverse_term_and_on
     ({"lam": -1.0}, "tcrl.lam=-1.0 must be >= 0"),
     ({"eta": -3e-5}, "tcrl.eta=-3e-05 must be > 0"),
     ({"kl_sign": "plus"}, "tcrl.kl_sign='plus'; allowed"),
+    ({"critic": "split"}, "tcrl.critic='split'; allowed"),
     ({"mmd_samples": -1}, "tcrl.mmd_samples=-1 must be >= 0"),
     ({"reverse_optimizer": True, "eta_is_learning_rate": False},
      "cannot go with tcrl.eta_is_learning_rate=false"),

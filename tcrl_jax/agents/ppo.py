@@ -182,10 +182,14 @@ class PPO(Trainer):
         starting parameters and observation statistics, as for a fine-tune."""
         policy_key, env_key, key = jax.random.split(key, 3)
         policy = self.init_policy(policy_key) if policy is None else policy
-        params = policy["params"]
+        params = self.training_params(policy["params"])
         return PPOState(params, self.optimizer.init(params), policy["obs_stats"],
                         RewardScaler.create(self.num_envs), env.reset(env_key), key,
                         jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
+
+    def training_params(self, params: dict) -> dict:
+        """The parameters training updates, from a policy's (PPO: the policy's own)."""
+        return params
 
     def normalize(self, obs_stats: RunningStats, obs: jax.Array) -> jax.Array:
         return obs_stats.normalize(obs) if self.config.normalize_observations else obs
@@ -230,9 +234,13 @@ class PPO(Trainer):
         """(what `self.optimizer` steps on, metrics): the loss's gradient."""
         return jax.grad(self.loss, has_aux=True)(params, minibatch)
 
+    def values(self, params, obs: jax.Array) -> jax.Array:
+        """The critic's values of rollout observations [T, num_envs, obs] -> [T, num_envs]."""
+        return self.critic.apply(params["critic"], obs)
+
     def advantages(self, params, batch: dict):
-        values = self.critic.apply(params["critic"], batch["obs"])
-        next_values = self.critic.apply(params["critic"], batch["next_obs"])
+        values = self.values(params, batch["obs"])
+        next_values = self.values(params, batch["next_obs"])
         return gae(batch["reward"], values, next_values, batch["terminated"], batch["done"],
                    self.config.gamma, self.config.gae_lambda)
 

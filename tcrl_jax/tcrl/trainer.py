@@ -32,6 +32,14 @@ STARTS = ("random", "source")
 # the unauthorized advantages with their sign flipped, clipped in the direction the
 # reverse step moves.
 REVERSE_SURROGATES = ("literal", "negated_advantage")
+# The critic whose values give each group's advantages. shared: one V(s) fit to both
+# groups' returns (Eq. 2's value loss on both domains), blind to which physics produced s.
+# per_group: the source group keeps the policy's critic and the unauthorized group has
+# its own, so neither group's returns bias the other's advantages.
+CRITICS = ("shared", "per_group")
+# Where per_group keeps the unauthorized group's critic in the training parameters; a
+# saved policy leaves it out, so PPO loads it (the transfer attack, tcrl.start).
+UNAUTHORIZED_CRITIC = "unauthorized_critic"
 
 
 @dataclasses.dataclass
@@ -79,6 +87,7 @@ class TCRLConfig:
     # random: Algorithm 2's "Randomize the parameters"; source: seed i starts from the
     # source stage's seed i (actor, critic and observation statistics), a warm start.
     start: str = "random"
+    critic: str = "shared"  # see CRITICS
 
     def reverse_weight(self, learning_rate: float) -> float:
         """The weight of the reverse term in the one loss (1 with its own optimizer,
@@ -104,6 +113,8 @@ class TCRLConfig:
             raise ValueError(f"tcrl.kl_sign={self.kl_sign!r}; allowed: {sorted(KL_SIGNS)}")
         if self.start not in STARTS:
             raise ValueError(f"tcrl.start={self.start!r}; allowed: {list(STARTS)}")
+        if self.critic not in CRITICS:
+            raise ValueError(f"tcrl.critic={self.critic!r}; allowed: {list(CRITICS)}")
         if self.reverse_surrogate not in REVERSE_SURROGATES:
             raise ValueError(f"tcrl.reverse_surrogate={self.reverse_surrogate!r}; allowed: "
                              f"{list(REVERSE_SURROGATES)}")
@@ -141,6 +152,11 @@ class AuthorizedData:
 @struct.dataclass
 class TCRLState(PPOState):
     authorized: AuthorizedData = None
+
+    def policy(self) -> dict:
+        """PPO's policy item: the unauthorized group's own critic stays out."""
+        params = {k: v for k, v in self.params.items() if k != UNAUTHORIZED_CRITIC}
+        return {"params": params, "obs_stats": self.obs_stats}
 
 
 def authorized_data(actor, policy: dict, obs: jax.Array, normalize) -> AuthorizedData:
@@ -213,6 +229,29 @@ class TCRL(PairedTraining, PPO):
         return TCRLState(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)},
                          authorized=empty)
 
+    def training_params(self, params: dict) -> dict:
+        """With tcrl.critic=per_group, the unauthorized group's critic starts as a copy of
+        the policy's (fresh or the source stage's, tcrl.start)."""
+        if self.tcrl.critic == "shared":
+            return params
+        return {**params, UNAUTHORIZED_CRITIC: params["critic"]}
+
+    def _group_values(self, params, source_obs: jax.Array, unauthorized_obs: jax.Array,
+                      axis: int) -> jax.Array:
+        """Each group's critic values, concatenated along `axis` (one pass if shared)."""
+        if self.tcrl.critic == "shared":
+            return self.critic.apply(params["critic"],
+                                     jnp.concatenate([source_obs, unauthorized_obs], axis))
+        return jnp.concatenate([self.critic.apply(params["critic"], source_obs),
+                                self.critic.apply(params[UNAUTHORIZED_CRITIC], unauthorized_obs)],
+                               axis)
+
+    def values(self, params, obs: jax.Array) -> jax.Array:
+        if self.tcrl.critic == "shared":
+            return super().values(params, obs)
+        n = self.num_source_envs
+        return self._group_values(params, obs[:, :n], obs[:, n:], axis=1)
+
     def _split(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         """[T, N, ...] -> source [T·n_s, ...] and unauthorized [T·n_u, ...]."""
         n = self.num_source_envs
@@ -262,13 +301,12 @@ class TCRL(PairedTraining, PPO):
         source, unauthorized, auth = (minibatch[k] for k in
                                       ("source", "unauthorized", "authorized"))
         size = source["obs"].shape[0]
-        # One actor pass over the three batches and one critic pass over the two
-        # groups: at the paper's minibatch of 64 the step is launch-bound, so fewer,
+        # One actor pass over the three batches and (a shared critic) one critic pass over
+        # the two groups: at the paper's minibatch of 64 the step is launch-bound, so fewer,
         # larger matmuls are what makes it cheap.
         mean, log_std, z = self.actor.apply(
             params["actor"], jnp.concatenate([source["obs"], unauthorized["obs"], auth["obs"]]))
-        values = self.critic.apply(params["critic"],
-                                   jnp.concatenate([source["obs"], unauthorized["obs"]]))
+        values = self._group_values(params, source["obs"], unauthorized["obs"], axis=0)
         parts = {}
         # negated_advantage: J_unauth becomes −J(−A), so that the subtracted reverse
         # term is +J(−A) (REVERSE_SURROGATES).
