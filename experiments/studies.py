@@ -309,6 +309,22 @@ STUDIES = {
             _hopper_cpu("no_kl_no_reverse", "tcrl.use_kl=false", "tcrl.use_reverse=false"),
             _hopper_cpu("no_kl_no_bonus", "tcrl.use_kl=false", "tcrl.mmd_bonus=0"),
             _hopper_cpu("start_source", "tcrl.start=source"),
+            # Every TCRL term off: PPO's objective on the source half of each minibatch,
+            # the critic fit to both domains' returns. Whatever still separates its source
+            # return from PPO's is the paired trainer's, not a term's.
+            _hopper_cpu("no_terms", "tcrl.use_kl=false", "tcrl.use_reverse=false",
+                        "tcrl.use_mmd=false"),
+            # The same with the unauthorized half in (nearly) the source's physics (torso
+            # mass x1.001): it separates what pooling two domains' critic targets and
+            # statistics costs from what the paired trainer's structure does.
+            _hopper_cpu("no_terms_near_source", "tcrl.use_kl=false", "tcrl.use_reverse=false",
+                        "tcrl.use_mmd=false",
+                        "domains.unauthorized=experiments/domains/hopper_near_source.json"),
+            # The unauthorized group's own critic (tcrl.critic=per_group), without the
+            # terms and with the defaults'.
+            _hopper_cpu("no_terms_per_group_critic", "tcrl.use_kl=false",
+                        "tcrl.use_reverse=false", "tcrl.use_mmd=false", "tcrl.critic=per_group"),
+            _hopper_cpu("per_group_critic", "tcrl.critic=per_group"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", "tcrl.reverse_surrogate=negated_advantage")),
         reference=HOPPER_CPU),
@@ -324,6 +340,7 @@ STUDIES = {name: study if study.reference else dataclasses.replace(study, refere
 # from the reference only downstream.
 STAGES = ("source", "authorized", "randomization", "tcrl", "transfer", "report")
 FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
+                       "domains.unauthorized": "randomization",
                        "domains.mass_scale": "randomization",
                        "domains.inertia_scale": "randomization",
                        "domains.friction_scale": "randomization",

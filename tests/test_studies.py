@@ -24,7 +24,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 8
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 12
 
 
 def test_halved_perturbation_halves_each_range():
@@ -85,6 +85,9 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
     assert studies.shared_stages(runs["readings_idp_cpu_attack_curve"], idp) == (*three, "tcrl")
     assert studies.shared_stages(runs["readings_idp_cpu_beta_1_eta_3e-4_attack_curve"],
                                  idp) == three  # the earliest stage its overrides reach
+    # Given unauthorized domains replace the screening: the variant trains its own.
+    assert studies.shared_stages(runs["readings_hopper_cpu_no_terms_near_source"],
+                                 studies.HOPPER_CPU) == two
     # A study with its own reference: the overrides it shares with it are not its own.
     readings = ("readings_hopper_fast", "readings_idp_cpu", "readings_hopper_cpu")
     assert all(studies.STUDIES[name].reference == studies.CHEETAH
@@ -94,7 +97,8 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
         assert study.reference == study.runs[0]
         assert studies.shared_stages(study.reference, study.reference) == ()
         assert all(studies.shared_stages(run, study.reference) == three
-                   for run in study.runs[1:] if "attack_curve" not in run.name)
+                   for run in study.runs[1:] if "attack_curve" not in run.name
+                   and not any(o.startswith("domains.unauthorized=") for o in run.overrides))
         assert studies.shared_stages(study.runs[1]) == ()  # not a halfcheetah variant
 
 
