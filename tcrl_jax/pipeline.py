@@ -274,7 +274,8 @@ def checkpointed_steps(run_dir: pathlib.Path, stage: str) -> int:
     """The env steps per agent of `stage`'s latest complete checkpoint in `run_dir` (0 if
     none; screening: its first round). Orbax names a step's folder by the step once it
     is complete, so only all-digit names count."""
-    folder = run_dir / stage / ("round0" if stage == "randomization" else "") / "checkpoints"
+    folder = (randomization.round_folder(run_dir / stage, 0) if stage == "randomization"
+              else run_dir / stage) / "checkpoints"
     steps = [int(path.name) for path in folder.glob("*") if path.name.isdigit()]
     return max(steps, default=0)
 

@@ -116,6 +116,11 @@ def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, polici
                           jax.random.split(train_key, len(candidates)), eval_key, policies)
 
 
+def round_folder(stage_dir: pathlib.Path, round_index: int) -> pathlib.Path:
+    """Where screening round `round_index` keeps its candidates, checkpoints and metrics."""
+    return stage_dir / f"round{round_index}"
+
+
 def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """Rounds of sampling and screening until `env.num_unauthorized_domains` domains are
     accepted; writes and returns the artifact. With `randomization.filter=false` the
@@ -150,7 +155,7 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
         pool = checkpoint.load_policy(run_dir / "source", template, config.checkpoint_meta("ppo"))
         curves = []
         for round_index in range(settings.max_rounds):
-            round_dir = stage_dir / f"round{round_index}"
+            round_dir = round_folder(stage_dir, round_index)
             candidates = [domains_lib.Domain.from_json(d) for d in record_or_reuse_json(
                 round_dir / CANDIDATES, [d.to_json() for d in sample_candidates(
                     config, round_index)], ScreeningError, "candidates")]

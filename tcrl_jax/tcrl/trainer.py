@@ -155,8 +155,9 @@ class TCRLState(PPOState):
 
     def policy(self) -> dict:
         """PPO's policy item: the unauthorized group's own critic stays out."""
-        params = {k: v for k, v in self.params.items() if k != UNAUTHORIZED_CRITIC}
-        return {"params": params, "obs_stats": self.obs_stats}
+        policy = super().policy()
+        return {**policy, "params": {k: v for k, v in policy["params"].items()
+                                     if k != UNAUTHORIZED_CRITIC}}
 
 
 def authorized_data(actor, policy: dict, obs: jax.Array, normalize) -> AuthorizedData:
