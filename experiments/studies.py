@@ -325,6 +325,15 @@ STUDIES = {
             _hopper_cpu("no_terms_per_group_critic", "tcrl.use_kl=false",
                         "tcrl.use_reverse=false", "tcrl.use_mmd=false", "tcrl.critic=per_group"),
             _hopper_cpu("per_group_critic", "tcrl.critic=per_group"),
+            # What the per-group critic left of the gap to the near-source run (0.72
+            # against 1.19): the observation normalizer on the source group alone and each
+            # group's rewards scaled by its own return std (tcrl.statistics=per_group),
+            # without the terms and with the defaults'.
+            _hopper_cpu("no_terms_per_group_critic_statistics", "tcrl.use_kl=false",
+                        "tcrl.use_reverse=false", "tcrl.use_mmd=false", "tcrl.critic=per_group",
+                        "tcrl.statistics=per_group"),
+            _hopper_cpu("per_group_critic_statistics", "tcrl.critic=per_group",
+                        "tcrl.statistics=per_group"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", "tcrl.reverse_surrogate=negated_advantage")),
         reference=HOPPER_CPU),

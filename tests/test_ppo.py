@@ -78,18 +78,28 @@ def test_running_stats_match_numpy():
     np.testing.assert_allclose(stats.var, data.var(0), rtol=1e-3)
 
 
-def test_reward_scaler_tracks_discounted_returns():
+@pytest.mark.parametrize("num_groups", [1, 2])
+def test_reward_scaler_tracks_discounted_returns(num_groups):
     rng = np.random.default_rng(3)
-    rewards = rng.normal(1.0, 1.0, size=(30, 3))
-    dones = rng.random((30, 3)) < 0.1
-    scaler = RewardScaler.create(3).update(jnp.asarray(rewards), jnp.asarray(dones), 0.9)
-    seen, running = [], np.zeros(3)
+    # Two groups of 2 envs whose rewards differ in scale: each gets its own std.
+    rewards = rng.normal(1.0, 1.0, size=(30, 4)) * np.array([1.0, 1.0, 5.0, 5.0])
+    dones = rng.random((30, 4)) < 0.1
+    scaler = RewardScaler.create(4, num_groups).update(jnp.asarray(rewards), jnp.asarray(dones),
+                                                       0.9)
+    seen, running = [], np.zeros(4)
     for t in range(30):
         running = running * 0.9 + rewards[t]
         seen.append(running.copy())
         running[dones[t]] = 0.0
-    np.testing.assert_allclose(scaler.stats.var, np.var(seen), rtol=1e-3)
+    seen = np.array(seen)
+    groups = np.split(seen, num_groups, axis=1)
+    np.testing.assert_allclose(scaler.stats.var, np.squeeze([np.var(g) for g in groups]),
+                               rtol=1e-3)
     np.testing.assert_allclose(scaler.returns, running, rtol=1e-5, atol=1e-6)
+    std = np.repeat([np.sqrt(np.var(g)) for g in groups], 4 // num_groups)
+    np.testing.assert_allclose(scaler.scale(jnp.asarray(rewards)), rewards / std, rtol=1e-3)
+    with pytest.raises(ValueError, match="4 environments cannot form 3 equal"):
+        RewardScaler.create(4, 3)
 
 
 def test_bad_ppo_config_is_refused():

@@ -194,6 +194,48 @@ def test_a_per_group_critic_fits_each_group_to_its_own_returns_and_stays_out_of_
         per_group.policy_template()["params"])
 
 
+@pytest.mark.parametrize("statistics", ["pooled", "per_group"])
+def test_per_group_statistics_normalize_by_the_source_group_and_scale_each_groups_rewards(
+        statistics):
+    from flax import struct
+    from point_reach import PointReach
+
+    @struct.dataclass
+    class TwoDomainReach(PointReach):
+        """The last half of the envs ("unauthorized") see states shifted by 3 and
+        rewards 5x the first half's: pooled statistics would mix the two."""
+
+        def step(self, state, action, reset_state):
+            state, tr = super().step(state, action, reset_state)
+            other = (jnp.arange(self.num_envs) >= self.num_envs // 2)
+            return state, tr.replace(obs=tr.obs + 3.0 * other[:, None],
+                                     reward=tr.reward * jnp.where(other, 5.0, 1.0))
+
+    env = TwoDomainReach(num_envs=8)
+    config = dataclasses.replace(CONFIG, steps_per_collect=64)
+    tcrl = TCRL(config, TCRLConfig(statistics=statistics), 2, 1, 4, 4, authorized_size=8)
+    state = tcrl.init(env, jax.random.key(0))
+    trained, _ = jax.jit(lambda s: tcrl.step(env, s))(state)
+    # The step's own rollout, replayed from its key (PPO.step splits it first).
+    rollout_key = jax.random.split(state.key, 3)[0]
+    _, tr = env.rollout(state.env_state, rollout_key, tcrl.policy(state.params, state.obs_stats),
+                        tcrl.rollout_length)
+    obs, rewards, done = (np.asarray(a) for a in (tr.obs, tr.reward, tr.terminated | tr.truncated))
+    followed = obs[:, :4] if statistics == "per_group" else obs
+    np.testing.assert_allclose(trained.obs_stats.mean, followed.reshape(-1, 2).mean(0),
+                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(trained.obs_stats.var, followed.reshape(-1, 2).var(0), rtol=1e-3)
+    seen, running = [], np.zeros(8)
+    for t in range(len(rewards)):
+        running = running * config.gamma + rewards[t]
+        seen.append(running.copy())
+        running[done[t]] = 0.0
+    seen = np.array(seen)
+    expected = ([seen[:, :4].var(), seen[:, 4:].var()] if statistics == "per_group"
+                else seen.var())
+    np.testing.assert_allclose(trained.reward_scaler.stats.var, expected, rtol=1e-3)
+
+
 def test_mmd_samples_computes_the_mmd_on_the_first_rows_of_each_group():
     mb = tiny_minibatch()
     params = tiny_params(tiny_tcrl())
@@ -357,6 +399,7 @@ def test_the_reverse_optimizer_steps_on_the_loss_without_the_reverse_term_and_on
     ({"eta": -3e-5}, "tcrl.eta=-3e-05 must be > 0"),
     ({"kl_sign": "plus"}, "tcrl.kl_sign='plus'; allowed"),
     ({"critic": "split"}, "tcrl.critic='split'; allowed"),
+    ({"statistics": "source"}, "tcrl.statistics='source'; allowed"),
     ({"mmd_samples": -1}, "tcrl.mmd_samples=-1 must be >= 0"),
     ({"reverse_optimizer": True, "eta_is_learning_rate": False},
      "cannot go with tcrl.eta_is_learning_rate=false"),

@@ -38,14 +38,25 @@ class RunningStats:
 @struct.dataclass
 class RewardScaler:
     """Divides rewards by the running std of the discounted return (per env
-    accumulators), as gym's NormalizeReward: the scale changes, the optimum does not."""
+    accumulators), as gym's NormalizeReward: the scale changes, the optimum does not.
+
+    With `num_groups` > 1 the environments form that many equal, contiguous groups,
+    each scaled by its own statistics (TCRL's source and unauthorized groups)."""
 
     returns: jax.Array  # [num_envs] running discounted return
-    stats: RunningStats
+    stats: RunningStats  # shape () for one group, (num_groups,) otherwise
 
     @staticmethod
-    def create(num_envs: int) -> "RewardScaler":
-        return RewardScaler(jnp.zeros(num_envs), RunningStats.create())
+    def create(num_envs: int, num_groups: int = 1) -> "RewardScaler":
+        if num_groups < 1 or num_envs % num_groups:
+            raise ValueError(f"{num_envs} environments cannot form {num_groups} equal "
+                             "reward-scaling groups")
+        return RewardScaler(jnp.zeros(num_envs),
+                            RunningStats.create(() if num_groups == 1 else (num_groups,)))
+
+    @property
+    def num_groups(self) -> int:
+        return self.stats.mean.size
 
     def update(self, rewards: jax.Array, dones: jax.Array, gamma: float) -> "RewardScaler":
         """Fold in rewards [T, num_envs] (dones end the accumulation after their step)."""
@@ -56,7 +67,11 @@ class RewardScaler:
             return jnp.where(done, 0.0, returns), returns
 
         returns, seen = jax.lax.scan(step, self.returns, (rewards, dones))
-        return RewardScaler(returns, self.stats.update(seen))
+        # [T, groups, envs per group] -> samples first, the group last (the stats' axis).
+        by_group = jnp.moveaxis(seen.reshape(seen.shape[0], self.num_groups, -1), 1, -1)
+        return RewardScaler(returns, self.stats.update(by_group))
 
     def scale(self, rewards: jax.Array, eps: float = 1e-8) -> jax.Array:
-        return rewards / jnp.sqrt(self.stats.var + eps)
+        """Rewards [..., num_envs], each env's divided by its group's std."""
+        std = jnp.sqrt(self.stats.var + eps).reshape(-1)
+        return rewards / jnp.repeat(std, rewards.shape[-1] // self.num_groups)

@@ -184,7 +184,8 @@ class PPO(Trainer):
         policy = self.init_policy(policy_key) if policy is None else policy
         params = self.training_params(policy["params"])
         return PPOState(params, self.optimizer.init(params), policy["obs_stats"],
-                        RewardScaler.create(self.num_envs), env.reset(env_key), key,
+                        RewardScaler.create(self.num_envs, self.reward_groups),
+                        env.reset(env_key), key,
                         jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
 
     def training_params(self, params: dict) -> dict:
@@ -193,6 +194,15 @@ class PPO(Trainer):
 
     def normalize(self, obs_stats: RunningStats, obs: jax.Array) -> jax.Array:
         return obs_stats.normalize(obs) if self.config.normalize_observations else obs
+
+    # The number of equal, contiguous environment groups whose rewards are scaled each by
+    # its own statistics (PPO: one).
+    reward_groups: int = 1
+
+    def normalized_states(self, obs: jax.Array) -> jax.Array:
+        """The rollout observations [T, num_envs, obs] that the observation normalizer
+        follows (PPO: all of them)."""
+        return obs
 
     def policy(self, params, obs_stats: RunningStats, deterministic: bool = False):
         """(obs, key) -> action: the mean clipped to [-1, 1], or an unclipped sample (MuJoCo
@@ -265,8 +275,8 @@ class PPO(Trainer):
                  "terminated": tr.terminated.astype(jnp.float32), "done": done}
         batch = self.shape_rewards(state, batch)
         params, opt_state, metrics = self.update(state, batch, update_key)
-        obs_stats = state.obs_stats.update(tr.obs) if config.normalize_observations \
-            else state.obs_stats
+        obs_stats = (state.obs_stats.update(self.normalized_states(tr.obs))
+                     if config.normalize_observations else state.obs_stats)
         metrics.update(self.episode_metrics(tr))
         env_steps = state.env_steps + config.steps_per_collect
         metrics["env_steps"] = env_steps

@@ -37,6 +37,12 @@ REVERSE_SURROGATES = ("literal", "negated_advantage")
 # per_group: the source group keeps the policy's critic and the unauthorized group has
 # its own, so neither group's returns bias the other's advantages.
 CRITICS = ("shared", "per_group")
+# The observation and reward statistics. pooled: the observation normalizer and the
+# reward scale follow both groups, so the unauthorized physics shift the source group's
+# inputs and advantages. per_group: the normalizer, which the policy carries wherever it
+# is deployed, follows the source group alone (the unauthorized states are normalized by
+# the source's statistics), and each group's rewards are scaled by its own return std.
+STATISTICS = ("pooled", "per_group")
 # Where per_group keeps the unauthorized group's critic in the training parameters; a
 # saved policy leaves it out, so PPO loads it (the transfer attack, tcrl.start).
 UNAUTHORIZED_CRITIC = "unauthorized_critic"
@@ -88,6 +94,7 @@ class TCRLConfig:
     # source stage's seed i (actor, critic and observation statistics), a warm start.
     start: str = "random"
     critic: str = "shared"  # see CRITICS
+    statistics: str = "pooled"  # see STATISTICS
 
     def reverse_weight(self, learning_rate: float) -> float:
         """The weight of the reverse term in the one loss (1 with its own optimizer,
@@ -115,6 +122,8 @@ class TCRLConfig:
             raise ValueError(f"tcrl.start={self.start!r}; allowed: {list(STARTS)}")
         if self.critic not in CRITICS:
             raise ValueError(f"tcrl.critic={self.critic!r}; allowed: {list(CRITICS)}")
+        if self.statistics not in STATISTICS:
+            raise ValueError(f"tcrl.statistics={self.statistics!r}; allowed: {list(STATISTICS)}")
         if self.reverse_surrogate not in REVERSE_SURROGATES:
             raise ValueError(f"tcrl.reverse_surrogate={self.reverse_surrogate!r}; allowed: "
                              f"{list(REVERSE_SURROGATES)}")
@@ -211,6 +220,7 @@ class TCRL(PairedTraining, PPO):
         self.tcrl = tcrl
         self.num_source_envs = num_source_envs
         self.authorized_size = authorized_size
+        self.reward_groups = 2 if tcrl.statistics == "per_group" else 1
         super().__init__(config, observation_size, action_size,
                          num_source_envs + num_unauthorized_envs)
         if tcrl.reverse_optimizer:
@@ -246,6 +256,9 @@ class TCRL(PairedTraining, PPO):
         return jnp.concatenate([self.critic.apply(params["critic"], source_obs),
                                 self.critic.apply(params[UNAUTHORIZED_CRITIC], unauthorized_obs)],
                                axis)
+
+    def normalized_states(self, obs: jax.Array) -> jax.Array:
+        return obs if self.tcrl.statistics == "pooled" else obs[:, :self.num_source_envs]
 
     def values(self, params, obs: jax.Array) -> jax.Array:
         if self.tcrl.critic == "shared":
