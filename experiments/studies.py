@@ -334,6 +334,17 @@ STUDIES = {
                         "tcrl.statistics=per_group"),
             _hopper_cpu("per_group_critic_statistics", "tcrl.critic=per_group",
                         "tcrl.statistics=per_group"),
+            # Which of the two closes the gap: the per-group statistics with the shared critic.
+            _hopper_cpu("no_terms_per_group_statistics", "tcrl.use_kl=false",
+                        "tcrl.use_reverse=false", "tcrl.use_mmd=false",
+                        "tcrl.statistics=per_group"),
+            # With the per-group critic and statistics the trainer without terms matches
+            # PPO (1.04) and the defaults' terms stall it (0.20): one term off at a time.
+            *(_hopper_cpu(f"per_group_critic_statistics_{label}", "tcrl.critic=per_group",
+                          "tcrl.statistics=per_group", override)
+              for label, override in (("no_kl", "tcrl.use_kl=false"),
+                                      ("no_reverse", "tcrl.use_reverse=false"),
+                                      ("no_bonus", "tcrl.mmd_bonus=0"))),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", "tcrl.reverse_surrogate=negated_advantage")),
         reference=HOPPER_CPU),
