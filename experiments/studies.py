@@ -345,6 +345,12 @@ STUDIES = {
               for label, override in (("no_kl", "tcrl.use_kl=false"),
                                       ("no_reverse", "tcrl.use_reverse=false"),
                                       ("no_bonus", "tcrl.mmd_bonus=0"))),
+            # Without the bonus the source matches PPO, but the reverse term is about 1e-5
+            # and a thief's fine-tune beats scratch: the reverse term 100x stronger (β = 1,
+            # η = lr, the hopper fast preset's reading that resisted).
+            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_eta_3e-4",
+                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
+                        "tcrl.beta=1", "tcrl.eta=3e-4"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", "tcrl.reverse_surrogate=negated_advantage")),
         reference=HOPPER_CPU),
