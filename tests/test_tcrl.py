@@ -207,7 +207,7 @@ def test_per_group_statistics_normalize_by_the_source_group_and_scale_each_group
 
         def step(self, state, action, reset_state):
             state, tr = super().step(state, action, reset_state)
-            other = (jnp.arange(self.num_envs) >= self.num_envs // 2)
+            other = jnp.arange(self.num_envs) >= self.num_envs // 2
             return state, tr.replace(obs=tr.obs + 3.0 * other[:, None],
                                      reward=tr.reward * jnp.where(other, 5.0, 1.0))
 

@@ -220,7 +220,6 @@ class TCRL(PairedTraining, PPO):
         self.tcrl = tcrl
         self.num_source_envs = num_source_envs
         self.authorized_size = authorized_size
-        self.reward_groups = 2 if tcrl.statistics == "per_group" else 1
         super().__init__(config, observation_size, action_size,
                          num_source_envs + num_unauthorized_envs)
         if tcrl.reverse_optimizer:
@@ -256,6 +255,11 @@ class TCRL(PairedTraining, PPO):
         return jnp.concatenate([self.critic.apply(params["critic"], source_obs),
                                 self.critic.apply(params[UNAUTHORIZED_CRITIC], unauthorized_obs)],
                                axis)
+
+    @property
+    def reward_groups(self) -> int:
+        """tcrl.statistics=per_group: the source and the unauthorized group, each its own."""
+        return 1 if self.tcrl.statistics == "pooled" else 2
 
     def normalized_states(self, obs: jax.Array) -> jax.Array:
         return obs if self.tcrl.statistics == "pooled" else obs[:, :self.num_source_envs]
