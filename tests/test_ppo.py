@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from point_reach import PointReach
+from references import running_discounted_returns
 from tcrl_jax.agents.normalize import RewardScaler, RunningStats
 from tcrl_jax.agents.ppo import PPO, PPOConfig, gae
 
@@ -86,12 +87,7 @@ def test_reward_scaler_tracks_discounted_returns(num_groups):
     dones = rng.random((30, 4)) < 0.1
     scaler = RewardScaler.create(4, num_groups).update(jnp.asarray(rewards), jnp.asarray(dones),
                                                        0.9)
-    seen, running = [], np.zeros(4)
-    for t in range(30):
-        running = running * 0.9 + rewards[t]
-        seen.append(running.copy())
-        running[dones[t]] = 0.0
-    seen = np.array(seen)
+    seen, running = running_discounted_returns(rewards, dones, 0.9)
     groups = np.split(seen, num_groups, axis=1)
     np.testing.assert_allclose(scaler.stats.var, np.squeeze([np.var(g) for g in groups]),
                                rtol=1e-3)

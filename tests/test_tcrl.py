@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from references import running_discounted_returns
 from tcrl_jax.agents import networks
 from tcrl_jax.agents.ppo import PPOConfig
 from tcrl_jax.tcrl import terms
@@ -225,12 +226,7 @@ def test_per_group_statistics_normalize_by_the_source_group_and_scale_each_group
     np.testing.assert_allclose(trained.obs_stats.mean, followed.reshape(-1, 2).mean(0),
                                rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(trained.obs_stats.var, followed.reshape(-1, 2).var(0), rtol=1e-3)
-    seen, running = [], np.zeros(8)
-    for t in range(len(rewards)):
-        running = running * config.gamma + rewards[t]
-        seen.append(running.copy())
-        running[done[t]] = 0.0
-    seen = np.array(seen)
+    seen, _ = running_discounted_returns(rewards, done, config.gamma)
     expected = ([seen[:, :4].var(), seen[:, 4:].var()] if statistics == "per_group"
                 else seen.var())
     np.testing.assert_allclose(trained.reward_scaler.stats.var, expected, rtol=1e-3)
