@@ -351,6 +351,29 @@ STUDIES = {
             _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_eta_3e-4",
                         "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
                         "tcrl.beta=1", "tcrl.eta=3e-4"),
+            # That took the source down (0.14): a weight between the two, and the same
+            # 100x weight on the reverse surrogate the clip bounds (PPO on the negated
+            # advantages), which cannot grow without bound as the literal one does.
+            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_eta_1e-4",
+                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
+                        "tcrl.beta=1", "tcrl.eta=1e-4"),
+            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_eta_3e-4_negated_advantage",
+                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
+                        "tcrl.beta=1", "tcrl.eta=3e-4", "tcrl.reverse_surrogate=negated_advantage"),
+            # Both took the source down (0.22, 0.21) with the entropy up (0.7-1.2 against
+            # 0.4-0.5): the log-std is shared by both groups, so the reverse term's push on
+            # it widens the source's policy too. The clipped reverse term kept off it.
+            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_eta_3e-4_negated_advantage"
+                        "_detached_log_std",
+                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
+                        "tcrl.beta=1", "tcrl.eta=3e-4", "tcrl.reverse_surrogate=negated_advantage",
+                        DETACHED_LOG_STD),
+            # That kept the entropy (0.5-0.6) but not the source (0.19): the reverse
+            # push through the shared mean generalizes to the source states. The weight
+            # 10x the defaults' instead of 100x (β = 1, the paper's η).
+            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1",
+                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
+                        "tcrl.beta=1"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", "tcrl.reverse_surrogate=negated_advantage")),
         reference=HOPPER_CPU),
