@@ -374,6 +374,17 @@ STUDIES = {
             _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1",
                         "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
                         "tcrl.beta=1"),
+            # β = 1 kept 0.65 of the source and a thief's fine-tune fell below scratch
+            # (92.6 % of PPO_Random): half that weight.
+            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_0.5",
+                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
+                        "tcrl.beta=0.5"),
+            # β = 0.5 kept as much source (0.65) and was less selective (unauthorized 0.54
+            # of the source, β = 1: 0.17). β = 1 started from the source policies, so that
+            # the source return has not to be learnt beside the reverse term.
+            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_start_source",
+                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
+                        "tcrl.beta=1", "tcrl.start=source"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", "tcrl.reverse_surrogate=negated_advantage")),
         reference=HOPPER_CPU),
