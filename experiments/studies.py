@@ -156,6 +156,7 @@ ATTACK_CURVE = f"transfer.eval_every={config_lib.Config().steps_per_log}"
 FRESH_CRITIC = "transfer.attacker_critic=fresh"
 RESET_LOG_STD = "transfer.reset_log_std=true"
 DETACHED_LOG_STD = "tcrl.reverse_through_log_std=false"
+NEGATED_ADVANTAGE = "tcrl.reverse_surrogate=negated_advantage"
 ADVANTAGE_BONUS = "tcrl.advantage_mmd_bonus=true"
 
 
@@ -175,6 +176,13 @@ HOPPER_CPU = Run("hopper_cpu_400k", "hopper",
 
 def _hopper_cpu(label: str, *overrides: str) -> Run:
     return _reading(HOPPER_CPU, "readings_hopper_cpu", label, *overrides)
+
+
+def _per_group_no_bonus(label: str, *overrides: str) -> Run:
+    """A hopper CPU reading on the trainer that matched PPO's source return: critic and
+    statistics per group, no +L_MMD bonus."""
+    return _hopper_cpu(f"per_group_critic_statistics_no_bonus_{label}", "tcrl.critic=per_group",
+                       "tcrl.statistics=per_group", "tcrl.mmd_bonus=0", *overrides)
 
 
 _THRESHOLD = RandomizationConfig().threshold_fraction
@@ -251,9 +259,9 @@ STUDIES = {
             # moves (tcrl.reverse_surrogate): the selective reading, and the 3x stronger
             # one whose unclipped form cost most of the source return.
             _idp_cpu("beta_1_eta_3e-4_negated_advantage", "tcrl.beta=1", "tcrl.eta=3e-4",
-                     "tcrl.reverse_surrogate=negated_advantage"),
+                     NEGATED_ADVANTAGE),
             _idp_cpu("beta_1_eta_1e-3_negated_advantage", "tcrl.beta=1", "tcrl.eta=1e-3",
-                     "tcrl.reverse_surrogate=negated_advantage"),
+                     NEGATED_ADVANTAGE),
             # A thief who stole only the deployed policy: the trained starts fine-tuned
             # with the scratch start's fresh critic (transfer.attacker_critic), beside the
             # two attack curves above with the inherited one.
@@ -348,45 +356,33 @@ STUDIES = {
             # Without the bonus the source matches PPO, but the reverse term is about 1e-5
             # and a thief's fine-tune beats scratch: the reverse term 100x stronger (β = 1,
             # η = lr, the hopper fast preset's reading that resisted).
-            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_eta_3e-4",
-                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
-                        "tcrl.beta=1", "tcrl.eta=3e-4"),
+            _per_group_no_bonus("beta_1_eta_3e-4", "tcrl.beta=1", "tcrl.eta=3e-4"),
             # That took the source down (0.14): a weight between the two, and the same
             # 100x weight on the reverse surrogate the clip bounds (PPO on the negated
             # advantages), which cannot grow without bound as the literal one does.
-            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_eta_1e-4",
-                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
-                        "tcrl.beta=1", "tcrl.eta=1e-4"),
-            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_eta_3e-4_negated_advantage",
-                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
-                        "tcrl.beta=1", "tcrl.eta=3e-4", "tcrl.reverse_surrogate=negated_advantage"),
+            _per_group_no_bonus("beta_1_eta_1e-4", "tcrl.beta=1", "tcrl.eta=1e-4"),
+            _per_group_no_bonus("beta_1_eta_3e-4_negated_advantage", "tcrl.beta=1", "tcrl.eta=3e-4",
+                                NEGATED_ADVANTAGE),
             # Both took the source down (0.22, 0.21) with the entropy up (0.7-1.2 against
             # 0.4-0.5): the log-std is shared by both groups, so the reverse term's push on
             # it widens the source's policy too. The clipped reverse term kept off it.
-            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_eta_3e-4_negated_advantage"
-                        "_detached_log_std",
-                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
-                        "tcrl.beta=1", "tcrl.eta=3e-4", "tcrl.reverse_surrogate=negated_advantage",
-                        DETACHED_LOG_STD),
+            _per_group_no_bonus("beta_1_eta_3e-4_negated_advantage_detached_log_std", "tcrl.beta=1",
+                                "tcrl.eta=3e-4", NEGATED_ADVANTAGE, DETACHED_LOG_STD),
             # That kept the entropy (0.5-0.6) but not the source (0.19): the reverse
             # push through the shared mean generalizes to the source states. The weight
             # 10x the defaults' instead of 100x (β = 1, the paper's η).
-            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1",
-                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
-                        "tcrl.beta=1"),
+            _per_group_no_bonus("beta_1", "tcrl.beta=1"),
             # β = 1 kept 0.65 of the source and a thief's fine-tune fell below scratch
             # (92.6 % of PPO_Random): half that weight.
-            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_0.5",
-                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
-                        "tcrl.beta=0.5"),
+            _per_group_no_bonus("beta_0.5", "tcrl.beta=0.5"),
             # β = 0.5 kept as much source (0.65) and was less selective (unauthorized 0.54
             # of the source, β = 1: 0.17). β = 1 started from the source policies, so that
-            # the source return has not to be learnt beside the reverse term.
-            _hopper_cpu("per_group_critic_statistics_no_bonus_beta_1_start_source",
-                        "tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0",
-                        "tcrl.beta=1", "tcrl.start=source"),
+            # the source return need not be learnt beside the reverse term.
+            _per_group_no_bonus("beta_1_start_source", "tcrl.beta=1", "tcrl.start=source"),
+            # β = 1 from scratch on the reverse surrogate the clip bounds.
+            _per_group_no_bonus("beta_1_negated_advantage", "tcrl.beta=1", NEGATED_ADVANTAGE),
             # The reverse term bounded by the clip (PPO on the negated advantages).
-            _hopper_cpu("negated_advantage", "tcrl.reverse_surrogate=negated_advantage")),
+            _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
 }
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
