@@ -178,11 +178,15 @@ def _hopper_cpu(label: str, *overrides: str) -> Run:
     return _reading(HOPPER_CPU, "readings_hopper_cpu", label, *overrides)
 
 
+def _per_group(label: str, *overrides: str) -> Run:
+    """A hopper CPU reading with the critic and the statistics per group."""
+    return _hopper_cpu(f"per_group_critic_statistics_{label}", "tcrl.critic=per_group",
+                       "tcrl.statistics=per_group", *overrides)
+
+
 def _per_group_no_bonus(label: str, *overrides: str) -> Run:
-    """A hopper CPU reading on the trainer that matched PPO's source return: critic and
-    statistics per group, no +L_MMD bonus."""
-    return _hopper_cpu(f"per_group_critic_statistics_no_bonus_{label}", "tcrl.critic=per_group",
-                       "tcrl.statistics=per_group", "tcrl.mmd_bonus=0", *overrides)
+    """The same without the +L_MMD bonus: the trainer that matched PPO's source return."""
+    return _per_group(f"no_bonus_{label}", "tcrl.mmd_bonus=0", *overrides)
 
 
 _THRESHOLD = RandomizationConfig().threshold_fraction
@@ -348,11 +352,9 @@ STUDIES = {
                         "tcrl.statistics=per_group"),
             # With the per-group critic and statistics the trainer without terms matches
             # PPO (1.04) and the defaults' terms stall it (0.20): one term off at a time.
-            *(_hopper_cpu(f"per_group_critic_statistics_{label}", "tcrl.critic=per_group",
-                          "tcrl.statistics=per_group", override)
-              for label, override in (("no_kl", "tcrl.use_kl=false"),
-                                      ("no_reverse", "tcrl.use_reverse=false"),
-                                      ("no_bonus", "tcrl.mmd_bonus=0"))),
+            _per_group("no_kl", "tcrl.use_kl=false"),
+            _per_group("no_reverse", "tcrl.use_reverse=false"),
+            _per_group("no_bonus", "tcrl.mmd_bonus=0"),
             # Without the bonus the source matches PPO, but the reverse term is about 1e-5
             # and a thief's fine-tune beats scratch: the reverse term 100x stronger (β = 1,
             # η = lr, the hopper fast preset's reading that resisted).
