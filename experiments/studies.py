@@ -156,6 +156,7 @@ ATTACK_CURVE = f"transfer.eval_every={config_lib.Config().steps_per_log}"
 FRESH_CRITIC = "transfer.attacker_critic=fresh"
 RESET_LOG_STD = "transfer.reset_log_std=true"
 DETACHED_LOG_STD = "tcrl.reverse_through_log_std=false"
+DETACHED_FEATURES = "tcrl.reverse_through_features=false"
 NEGATED_ADVANTAGE = "tcrl.reverse_surrogate=negated_advantage"
 ADVANTAGE_BONUS = "tcrl.advantage_mmd_bonus=true"
 
@@ -383,6 +384,13 @@ STUDIES = {
             _per_group_no_bonus("beta_1_start_source", "tcrl.beta=1", "tcrl.start=source"),
             # β = 1 from scratch on the reverse surrogate the clip bounds.
             _per_group_no_bonus("beta_1_negated_advantage", "tcrl.beta=1", NEGATED_ADVANTAGE),
+            # Every form of the reverse term cost the source: is it the push on the shared
+            # feature net that reaches the source states? The reverse term kept off it
+            # (tcrl.reverse_through_features=false: mean head and log-std only), at 10x
+            # (β = 1, source 0.65 with the feature net) and 100x (β = 1, η = 3e-4: 0.14).
+            _per_group_no_bonus("beta_1_detached_features", "tcrl.beta=1", DETACHED_FEATURES),
+            _per_group_no_bonus("beta_1_eta_3e-4_detached_features", "tcrl.beta=1",
+                                "tcrl.eta=3e-4", DETACHED_FEATURES),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),

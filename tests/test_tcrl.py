@@ -336,6 +336,32 @@ def test_reverse_through_log_std_false_removes_exactly_the_reverse_terms_log_std
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-8, err_msg=str(path))
 
 
+def test_reverse_through_features_false_removes_exactly_the_reverse_terms_feature_gradient():
+    """tcrl.reverse_through_features=false: the same loss; the feature net's gradient is
+    the one without the reverse term, the mean head's and the log-std's the default's."""
+    mb = tiny_minibatch(6)
+    params = tiny_params(tiny_tcrl())
+
+    def loss_and_grads(**switches):
+        return jax.value_and_grad(lambda p: tiny_tcrl(**switches).loss(p, mb)[0])(params)
+
+    (default_loss, default), (loss, head_only) = (
+        loss_and_grads(), loss_and_grads(reverse_through_features=False))
+    _, no_reverse = loss_and_grads(use_reverse=False)
+    np.testing.assert_allclose(float(loss), float(default_loss), rtol=1e-6)
+    # The reverse term moves both the feature net and the mean head by default.
+    for module in ("features", "Dense_0"):
+        assert max(float(jnp.abs(a - b).max()) for a, b in zip(
+            jax.tree.leaves(default["actor"]["params"][module]),
+            jax.tree.leaves(no_reverse["actor"]["params"][module]), strict=True)) > 1e-5
+    for (path, got), with_reverse, without in zip(
+            jax.tree_util.tree_leaves_with_path(head_only), jax.tree.leaves(default),
+            jax.tree.leaves(no_reverse), strict=True):
+        keys = tuple(k.key for k in path)
+        want = without if keys[:3] == ("actor", "params", "features") else with_reverse
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-8, err_msg=str(keys))
+
+
 def test_the_reverse_optimizer_steps_on_the_loss_without_the_reverse_term_and_on_it_alone():
     """tcrl.reverse_optimizer: the main gradient is the loss's without the reverse term,
     the second is the reverse term's at weight 1, and each goes through its own Adam

@@ -47,9 +47,14 @@ class Actor(nn.Module):
     init_log_std: float = -0.5
 
     @nn.compact
-    def __call__(self, obs: jax.Array):
+    def __call__(self, obs: jax.Array, head_only_rows: jax.Array | None = None):
+        """`head_only_rows` (bool, one per row): those rows' features reach the mean head
+        without their gradient, so a loss on them moves the head and the log-std, not
+        the feature net (`tcrl.reverse_through_features`); the outputs are unchanged."""
         z = FeatureNet(self.hidden, name="features")(obs)
-        mean = _dense(self.action_size, 0.01)(z)
+        head_input = (z if head_only_rows is None else
+                      jnp.where(head_only_rows[:, None], jax.lax.stop_gradient(z), z))
+        mean = _dense(self.action_size, 0.01)(head_input)
         log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
                              (self.action_size,))
         return mean, jnp.broadcast_to(log_std, mean.shape), z

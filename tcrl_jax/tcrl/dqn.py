@@ -31,6 +31,9 @@ def check_readings(tcrl: TCRLConfig) -> None:
     if not tcrl.reverse_through_log_std:
         raise ValueError("tcrl.reverse_through_log_std=false is for the PPO version; "
                          "TCRL-DQN's policy has no log-std")
+    if not tcrl.reverse_through_features:
+        raise ValueError("tcrl.reverse_through_features=false is for the PPO version; "
+                         "TCRL-DQN's Q-network has no separate policy head")
     if tcrl.advantage_mmd_bonus:
         raise ValueError("tcrl.advantage_mmd_bonus=true is for the PPO version; TCRL-DQN "
                          "has no advantages (its targets are TD targets)")

@@ -90,6 +90,11 @@ class TCRLConfig:
     # state-dependent mean only. The log-std is one vector for every domain: lowering it
     # cannot be selective, and a thief undoes it in one line (transfer.reset_log_std).
     reverse_through_log_std: bool = True
+    # False: the reverse term's gradient stops at the feature net's output z, so it moves
+    # the mean head (and the log-std) only; the feature net, which the source states
+    # share, learns from J_src, the KL and the MMD terms. (With mmd_weight_gradient, the
+    # L_MMD factor's own gradient still reaches the feature net.)
+    reverse_through_features: bool = True
     # random: Algorithm 2's "Randomize the parameters"; source: seed i starts from the
     # source stage's seed i (actor, critic and observation statistics), a warm start.
     start: str = "random"
@@ -322,8 +327,11 @@ class TCRL(PairedTraining, PPO):
         # One actor pass over the three batches and (a shared critic) one critic pass over
         # the two groups: at the paper's minibatch of 64 the step is launch-bound, so fewer,
         # larger matmuls are what makes it cheap.
-        mean, log_std, z = self.actor.apply(
-            params["actor"], jnp.concatenate([source["obs"], unauthorized["obs"], auth["obs"]]))
+        obs = jnp.concatenate([source["obs"], unauthorized["obs"], auth["obs"]])
+        row = jnp.arange(obs.shape[0])
+        # The unauthorized rows, whose loss is the reverse term's.
+        head_only = (None if tcrl.reverse_through_features else (row >= size) & (row < 2 * size))
+        mean, log_std, z = self.actor.apply(params["actor"], obs, head_only)
         values = self._group_values(params, source["obs"], unauthorized["obs"], axis=0)
         parts = {}
         # negated_advantage: J_unauth becomes −J(−A), so that the subtracted reverse
