@@ -391,6 +391,12 @@ STUDIES = {
             _per_group_no_bonus("beta_1_detached_features", "tcrl.beta=1", DETACHED_FEATURES),
             _per_group_no_bonus("beta_1_eta_3e-4_detached_features", "tcrl.beta=1",
                                 "tcrl.eta=3e-4", DETACHED_FEATURES),
+            # Kept off the feature net the reverse term spares the source (1.11 at 10x) and
+            # loses the selectivity (unauthorized 0.55 of the source against 0.17): both
+            # go through the feature net. A stronger anchor to π_auth on D_auth (the KL
+            # weight λ 10x and 100x), to hold the source while β = 1's push reshapes it.
+            _per_group_no_bonus("beta_1_lam_1e-2", "tcrl.beta=1", "tcrl.lam=1e-2"),
+            _per_group_no_bonus("beta_1_lam_1e-1", "tcrl.beta=1", "tcrl.lam=1e-1"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
