@@ -397,6 +397,13 @@ STUDIES = {
             # weight λ 10x and 100x), to hold the source while β = 1's push reshapes it.
             _per_group_no_bonus("beta_1_lam_1e-2", "tcrl.beta=1", "tcrl.lam=1e-2"),
             _per_group_no_bonus("beta_1_lam_1e-1", "tcrl.beta=1", "tcrl.lam=1e-1"),
+            # Neither held the source (0.18, 0.27). Kept off the feature net, the reverse term
+            # acts through a linear head on features the groups share (no +L_MMD bonus): a
+            # bonus 100x below the defaults' to pull the groups' features apart, with the
+            # reverse term through the feature net and kept off it.
+            _per_group("beta_1_mmd_bonus_0.01", "tcrl.beta=1", "tcrl.mmd_bonus=0.01"),
+            _per_group("beta_1_mmd_bonus_0.01_detached_features", "tcrl.beta=1",
+                       "tcrl.mmd_bonus=0.01", DETACHED_FEATURES),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
