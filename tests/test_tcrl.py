@@ -307,59 +307,51 @@ def test_the_negated_advantage_reverse_term_stops_where_the_ratio_leaves_the_cli
     assert reverse_gradient("negated_advantage") == 0.0
 
 
-def test_reverse_through_log_std_false_removes_exactly_the_reverse_terms_log_std_gradient():
-    """tcrl.reverse_through_log_std=false: the same loss; the log-std's gradient is the
-    one without the reverse term, every other parameter's the default's."""
-    mb = tiny_minibatch(5)
+def gradients_split_by_switch(seed: int, detached: tuple, **switch):
+    """Checks that `switch` leaves the loss as it is, gives the parameters under the path
+    prefix `detached` the gradient of the loss without the reverse term and every other
+    parameter the default's; returns (default gradient, no-reverse gradient)."""
+    mb = tiny_minibatch(seed)
     params = tiny_params(tiny_tcrl())
 
     def loss_and_grads(**switches):
         return jax.value_and_grad(lambda p: tiny_tcrl(**switches).loss(p, mb)[0])(params)
 
-    (default_loss, default), (loss, detached) = (loss_and_grads(),
-                                                 loss_and_grads(reverse_through_log_std=False))
+    (default_loss, default), (loss, switched) = loss_and_grads(), loss_and_grads(**switch)
     _, no_reverse = loss_and_grads(use_reverse=False)
     np.testing.assert_allclose(float(loss), float(default_loss), rtol=1e-6)
-    log_std = ("actor", "params", "log_std")
+    for (path, got), with_reverse, without in zip(
+            jax.tree_util.tree_leaves_with_path(switched), jax.tree.leaves(default),
+            jax.tree.leaves(no_reverse), strict=True):
+        keys = tuple(k.key for k in path)
+        want = without if keys[:len(detached)] == detached else with_reverse
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-8, err_msg=str(keys))
+    return default, no_reverse
 
-    def leaf(tree, path):
-        for key in path:
-            tree = tree[key]
-        return tree
 
-    np.testing.assert_allclose(leaf(detached, log_std), leaf(no_reverse, log_std), rtol=1e-5,
-                               atol=1e-8)
-    assert float(jnp.abs(leaf(default, log_std) - leaf(no_reverse, log_std)).max()) > 1e-5
-    for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(detached),
-                                 jax.tree.leaves(default), strict=True):
-        if tuple(k.key for k in path) != log_std:
-            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-8, err_msg=str(path))
+def largest_difference(a, b) -> float:
+    return max(float(jnp.abs(x - y).max())
+               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
+def test_reverse_through_log_std_false_removes_exactly_the_reverse_terms_log_std_gradient():
+    """tcrl.reverse_through_log_std=false: the same loss; the log-std's gradient is the
+    one without the reverse term, every other parameter's the default's."""
+    default, no_reverse = gradients_split_by_switch(5, ("actor", "params", "log_std"),
+                                                    reverse_through_log_std=False)
+    assert largest_difference(default["actor"]["params"]["log_std"],
+                              no_reverse["actor"]["params"]["log_std"]) > 1e-5
 
 
 def test_reverse_through_features_false_removes_exactly_the_reverse_terms_feature_gradient():
     """tcrl.reverse_through_features=false: the same loss; the feature net's gradient is
     the one without the reverse term, the mean head's and the log-std's the default's."""
-    mb = tiny_minibatch(6)
-    params = tiny_params(tiny_tcrl())
-
-    def loss_and_grads(**switches):
-        return jax.value_and_grad(lambda p: tiny_tcrl(**switches).loss(p, mb)[0])(params)
-
-    (default_loss, default), (loss, head_only) = (
-        loss_and_grads(), loss_and_grads(reverse_through_features=False))
-    _, no_reverse = loss_and_grads(use_reverse=False)
-    np.testing.assert_allclose(float(loss), float(default_loss), rtol=1e-6)
+    default, no_reverse = gradients_split_by_switch(6, ("actor", "params", "features"),
+                                                    reverse_through_features=False)
     # The reverse term moves both the feature net and the mean head by default.
     for module in ("features", "Dense_0"):
-        assert max(float(jnp.abs(a - b).max()) for a, b in zip(
-            jax.tree.leaves(default["actor"]["params"][module]),
-            jax.tree.leaves(no_reverse["actor"]["params"][module]), strict=True)) > 1e-5
-    for (path, got), with_reverse, without in zip(
-            jax.tree_util.tree_leaves_with_path(head_only), jax.tree.leaves(default),
-            jax.tree.leaves(no_reverse), strict=True):
-        keys = tuple(k.key for k in path)
-        want = without if keys[:3] == ("actor", "params", "features") else with_reverse
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-8, err_msg=str(keys))
+        assert largest_difference(default["actor"]["params"][module],
+                                  no_reverse["actor"]["params"][module]) > 1e-5
 
 
 def test_the_reverse_optimizer_steps_on_the_loss_without_the_reverse_term_and_on_it_alone():
