@@ -85,6 +85,8 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
      "reverse_through_log_std=false is for the PPO version"),
     (["env=maze", "tcrl.reverse_through_features=false"],
      "reverse_through_features=false is for the PPO version"),
+    (["env=maze", "tcrl.mmd_through_source_features=false"],
+     "mmd_through_source_features=false is for the PPO version"),
     (["env=maze", "tcrl.advantage_mmd_bonus=true"],
      "advantage_mmd_bonus=true is for the PPO version"),
     (["env=maze", "tcrl.mmd_samples=32"], "mmd_samples=32 is for the PPO version"),

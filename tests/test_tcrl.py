@@ -354,6 +354,39 @@ def test_reverse_through_features_false_removes_exactly_the_reverse_terms_featur
                                   no_reverse["actor"]["params"][module]) > 1e-5
 
 
+def test_mmd_through_source_features_false_removes_the_bonus_gradient_through_the_source_rows():
+    """tcrl.mmd_through_source_features=false: the same loss; the gradient is the
+    default's less the +L_MMD bonus's part through the source rows' features, which the
+    chain rule splits off and which is computed here from the actor on the source states
+    alone, the unauthorized features held fixed."""
+    mb = tiny_minibatch(7)
+    tcrl = tiny_tcrl()
+    params = tiny_params(tcrl)
+
+    def loss_and_grads(**switches):
+        return jax.value_and_grad(lambda p: tiny_tcrl(**switches).loss(p, mb)[0])(params)
+
+    (default_loss, default), (loss, switched) = (
+        loss_and_grads(), loss_and_grads(mmd_through_source_features=False))
+    np.testing.assert_allclose(float(loss), float(default_loss), rtol=1e-6)
+    z_unauthorized = tcrl.actor.apply(params["actor"], mb["unauthorized"]["obs"])[2]
+
+    def bonus_through_source_rows(actor_params):
+        z_source = tcrl.actor.apply(actor_params, mb["source"]["obs"])[2]
+        return tcrl.tcrl.mmd_bonus * terms.mmd_loss(
+            terms.mmd(z_source, z_unauthorized), tcrl.tcrl.alpha, tcrl.tcrl.beta)
+
+    through_source = {"actor": jax.grad(bonus_through_source_rows)(params["actor"]),
+                      "critic": jax.tree.map(jnp.zeros_like, params["critic"])}
+    assert largest_difference(through_source, jax.tree.map(jnp.zeros_like,
+                                                            through_source)) > 1e-5
+    # The loss is −objective and the bonus enters the objective with a plus sign.
+    want = jax.tree.map(lambda g, part: g + part, default, through_source)
+    for (path, got), expected in zip(jax.tree_util.tree_leaves_with_path(switched),
+                                     jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-7, err_msg=str(path))
+
+
 def test_the_reverse_optimizer_steps_on_the_loss_without_the_reverse_term_and_on_it_alone():
     """tcrl.reverse_optimizer: the main gradient is the loss's without the reverse term,
     the second is the reverse term's at weight 1, and each goes through its own Adam

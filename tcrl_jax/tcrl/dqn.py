@@ -34,6 +34,9 @@ def check_readings(tcrl: TCRLConfig) -> None:
     if not tcrl.reverse_through_features:
         raise ValueError("tcrl.reverse_through_features=false is for the PPO version; "
                          "TCRL-DQN's Q-network has no separate policy head")
+    if not tcrl.mmd_through_source_features:
+        raise ValueError("tcrl.mmd_through_source_features=false is for the PPO version; "
+                         "TCRL-DQN keeps Eq. 3's MMD through both groups' features")
     if tcrl.advantage_mmd_bonus:
         raise ValueError("tcrl.advantage_mmd_bonus=true is for the PPO version; TCRL-DQN "
                          "has no advantages (its targets are TD targets)")

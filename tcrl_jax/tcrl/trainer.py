@@ -95,6 +95,10 @@ class TCRLConfig:
     # share, learns from J_src, the KL and the MMD terms. (With mmd_weight_gradient, the
     # L_MMD factor's own gradient still reaches the feature net.)
     reverse_through_features: bool = True
+    # False: the MMD's gradient stops at the source rows' features, so the +L_MMD bonus
+    # (and with mmd_weight_gradient the weight's gradient) moves the unauthorized
+    # group's features away from the source's, not the source's away from them.
+    mmd_through_source_features: bool = True
     # random: Algorithm 2's "Randomize the parameters"; source: seed i starts from the
     # source stage's seed i (actor, critic and observation statistics), a warm start.
     start: str = "random"
@@ -351,7 +355,9 @@ class TCRL(PairedTraining, PPO):
             parts[name] = {"objective": objective, "ratio": ratio,
                            "value_loss": jnp.mean((mb["return"] - values[rows]) ** 2),
                            "approx_kl": jnp.mean(mb["log_prob"] - log_prob)}
-        mmd_value = self._mmd(z[:size], z[size:2 * size])
+        z_source = (z[:size] if tcrl.mmd_through_source_features
+                    else jax.lax.stop_gradient(z[:size]))
+        mmd_value = self._mmd(z_source, z[size:2 * size])
         l_mmd = terms.mmd_loss(mmd_value, tcrl.alpha, tcrl.beta)
         kl = terms.gaussian_kl(mean[2 * size:], log_std[2 * size:], auth["mean"],
                                auth["log_std"]).mean()
