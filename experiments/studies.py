@@ -157,6 +157,7 @@ FRESH_CRITIC = "transfer.attacker_critic=fresh"
 RESET_LOG_STD = "transfer.reset_log_std=true"
 DETACHED_LOG_STD = "tcrl.reverse_through_log_std=false"
 DETACHED_FEATURES = "tcrl.reverse_through_features=false"
+MMD_OFF_SOURCE_FEATURES = "tcrl.mmd_through_source_features=false"
 NEGATED_ADVANTAGE = "tcrl.reverse_surrogate=negated_advantage"
 ADVANTAGE_BONUS = "tcrl.advantage_mmd_bonus=true"
 
@@ -404,6 +405,34 @@ STUDIES = {
             _per_group("beta_1_mmd_bonus_0.01", "tcrl.beta=1", "tcrl.mmd_bonus=0.01"),
             _per_group("beta_1_mmd_bonus_0.01_detached_features", "tcrl.beta=1",
                        "tcrl.mmd_bonus=0.01", DETACHED_FEATURES),
+            # The bonus raised the MMD to about 1 and with it L_MMD, the reverse term's
+            # weight (0.8 against 0.2-0.4): kept off the feature net, is it the bonus or
+            # the weight that made the head selective? β = 3 without the bonus gives that
+            # weight on unseparated features.
+            _per_group_no_bonus("beta_3_detached_features", "tcrl.beta=3", DETACHED_FEATURES),
+            # β = 3 kept the source (0.95) and was not selective (0.53): the separated
+            # features, not the weight, made the head selective. Does the bonus's cost to
+            # the source shrink faster than its separation? A third of 0.01, and 3x it.
+            _per_group("beta_1_mmd_bonus_0.003_detached_features", "tcrl.beta=1",
+                       "tcrl.mmd_bonus=0.003", DETACHED_FEATURES),
+            _per_group("beta_1_mmd_bonus_0.03_detached_features", "tcrl.beta=1",
+                       "tcrl.mmd_bonus=0.03", DETACHED_FEATURES),
+            # 0.003 did not separate the features (MMD 0.18-0.46; unauthorized 0.87 of the
+            # source) and 0.03 took the source to 0.20: the bonus's push itself costs
+            # the source. Is it the push on the source states' features? The bonus's
+            # gradient kept to the unauthorized rows, at 0.01 and 0.03.
+            _per_group("beta_1_mmd_bonus_0.01_detached_features_mmd_off_source_features",
+                       "tcrl.beta=1", "tcrl.mmd_bonus=0.01", DETACHED_FEATURES,
+                       MMD_OFF_SOURCE_FEATURES),
+            _per_group("beta_1_mmd_bonus_0.03_detached_features_mmd_off_source_features",
+                       "tcrl.beta=1", "tcrl.mmd_bonus=0.03", DETACHED_FEATURES,
+                       MMD_OFF_SOURCE_FEATURES),
+            # Kept to the unauthorized rows the bonus no longer separates the features
+            # (0.01: MMD 0.15-0.34) and the source still falls. Every route to selectivity
+            # went through reshaping features that the source states share: is it the
+            # 64-wide net's capacity? β = 1 (0.65, 0.17 at 64 wide) with nets 256 wide,
+            # the whole pipeline again so that PPO's source return is the same width's.
+            _per_group_no_bonus("beta_1_hidden_256", "tcrl.beta=1", "ppo.hidden=256,256"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
