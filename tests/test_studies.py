@@ -98,8 +98,13 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
         assert studies.shared_stages(study.reference, study.reference) == ()
         assert all(studies.shared_stages(run, study.reference) == three
                    for run in study.runs[1:] if "attack_curve" not in run.name
-                   and not any(o.startswith("domains.unauthorized=") for o in run.overrides))
+                   and not any(o.startswith(("domains.unauthorized=", "ppo."))
+                               for o in run.overrides))
         assert studies.shared_stages(study.runs[1]) == ()  # not a halfcheetah variant
+    # Another network width reaches the source stage: the whole pipeline runs again.
+    assert studies.shared_stages(
+        runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_1_hidden_256"],
+        studies.HOPPER_CPU) == ()
 
 
 def test_a_variant_starts_from_a_copy_of_the_reference_stages(tmp_path, monkeypatch):
