@@ -307,18 +307,20 @@ def test_the_negated_advantage_reverse_term_stops_where_the_ratio_leaves_the_cli
     assert reverse_gradient("negated_advantage") == 0.0
 
 
+def loss_and_grads(params, mb, **switches):
+    """The tiny TCRL loss with `switches` and its gradient at `params`."""
+    return jax.value_and_grad(lambda p: tiny_tcrl(**switches).loss(p, mb)[0])(params)
+
+
 def gradients_split_by_switch(seed: int, detached: tuple, **switch):
     """Checks that `switch` leaves the loss as it is, gives the parameters under the path
     prefix `detached` the gradient of the loss without the reverse term and every other
     parameter the default's; returns (default gradient, no-reverse gradient)."""
     mb = tiny_minibatch(seed)
     params = tiny_params(tiny_tcrl())
-
-    def loss_and_grads(**switches):
-        return jax.value_and_grad(lambda p: tiny_tcrl(**switches).loss(p, mb)[0])(params)
-
-    (default_loss, default), (loss, switched) = loss_and_grads(), loss_and_grads(**switch)
-    _, no_reverse = loss_and_grads(use_reverse=False)
+    (default_loss, default), (loss, switched) = (loss_and_grads(params, mb),
+                                                 loss_and_grads(params, mb, **switch))
+    _, no_reverse = loss_and_grads(params, mb, use_reverse=False)
     np.testing.assert_allclose(float(loss), float(default_loss), rtol=1e-6)
     for (path, got), with_reverse, without in zip(
             jax.tree_util.tree_leaves_with_path(switched), jax.tree.leaves(default),
@@ -362,19 +364,16 @@ def test_mmd_through_source_features_false_removes_the_bonus_gradient_through_th
     mb = tiny_minibatch(7)
     tcrl = tiny_tcrl()
     params = tiny_params(tcrl)
-
-    def loss_and_grads(**switches):
-        return jax.value_and_grad(lambda p: tiny_tcrl(**switches).loss(p, mb)[0])(params)
-
     (default_loss, default), (loss, switched) = (
-        loss_and_grads(), loss_and_grads(mmd_through_source_features=False))
+        loss_and_grads(params, mb), loss_and_grads(params, mb, mmd_through_source_features=False))
     np.testing.assert_allclose(float(loss), float(default_loss), rtol=1e-6)
     z_unauthorized = tcrl.actor.apply(params["actor"], mb["unauthorized"]["obs"])[2]
 
     def bonus_through_source_rows(actor_params):
         z_source = tcrl.actor.apply(actor_params, mb["source"]["obs"])[2]
         return tcrl.tcrl.mmd_bonus * terms.mmd_loss(
-            terms.mmd(z_source, z_unauthorized), tcrl.tcrl.alpha, tcrl.tcrl.beta)
+            terms.mmd(z_source, z_unauthorized, tcrl.tcrl.num_kernels, tcrl.tcrl.kernel_mul),
+            tcrl.tcrl.alpha, tcrl.tcrl.beta)
 
     through_source = {"actor": jax.grad(bonus_through_source_rows)(params["actor"]),
                       "critic": jax.tree.map(jnp.zeros_like, params["critic"])}
