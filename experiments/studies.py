@@ -28,9 +28,10 @@ halfcheetah run (table1_halfcheetah) is every paper table's reference column, an
 starts from a copy of the reference run's stages that its overrides do not touch
 (`shared_stages`: source, authorized and, for tcrl.* overrides, randomization; for
 transfer.* overrides also tcrl; the copy is recorded in the run folder's
-shared_stages.json): run table1 first. A variant whose overrides hold another finished
-variant's takes that one's stages where it shares more (`nearest_base`: an attack setting
-added to a TCRL reading takes the reading's TCRL policies).
+shared_stages.json): run table1 first. A variant takes the stages of another finished
+run of its study where it shares more with it (`nearest_base`: an attack setting added to
+a TCRL reading takes the reading's TCRL policies; a reading of another network width
+takes the first three stages of a finished reading of that width).
 
 `run` advances the study's unfinished runs in order within `--budget-s` (one device
 call; a stopped run resumes next time; `--tar-dir` packs each run folder it touched, to
@@ -433,6 +434,10 @@ STUDIES = {
             # 64-wide net's capacity? β = 1 (0.65, 0.17 at 64 wide) with nets 256 wide,
             # the whole pipeline again so that PPO's source return is the same width's.
             _per_group_no_bonus("beta_1_hidden_256", "tcrl.beta=1", "ppo.hidden=256,256"),
+            # At 256 wide that reading kept the source (1.13 of PPO's) and was selective
+            # (0.39): do the defaults' terms stall at that width too (0.17 at 64 wide)?
+            # Its first three stages are that reading's.
+            _hopper_cpu("hidden_256", "ppo.hidden=256,256"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
@@ -458,14 +463,14 @@ FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
 
 
 def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
-    """The stages `run` can take from `base`: those before the first stage that any of
-    its overrides beyond `base`'s is read by (none for an override not listed, or when
-    `base` has an override `run` lacks)."""
-    own = [o for o in run.overrides if o not in base.overrides]
-    if not own or run.env != base.env or not set(base.overrides) <= set(run.overrides):
+    """The stages `run` can take from `base`: those before the first stage that reads
+    any override the two runs do not share, either's (none for an override not listed,
+    another robot, or the same run)."""
+    differ = set(run.overrides) ^ set(base.overrides)
+    if not differ or run.env != base.env:
         return ()
     firsts = []
-    for override in own:
+    for override in sorted(differ):
         key = override.partition("=")[0]
         first = next((stage for prefix, stage in FIRST_STAGE_READING.items()
                       if key == prefix or (prefix.endswith(".") and key.startswith(prefix))),
@@ -478,14 +483,20 @@ def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
 
 def nearest_base(run: Run, bases: tuple[Run, ...]) -> tuple[Run, pathlib.Path,
                                                            tuple[str, ...]] | None:
-    """Of `bases` (a study's runs, its reference first), the one `run` can take the most
-    stages from (`shared_stages`) among those whose folder here has finished them, with
-    its folder and those stages; the first such on a tie; None if there is none. The
+    """Of `bases` listed before `run` (a study's runs in order, its reference first; all
+    of them for a run not listed), the one `run` can take the most stages from
+    (`shared_stages`) among those whose folder here has finished them, with its folder
+    and those stages; the first such on a tie; None if there is none. Only earlier ones:
+    a carried run's archive leaves out the stages it copied, and `run --unpack-dir`
+    restores the runs in the study's order. The
     variant that differs from a finished variant in its transfer stage alone (the log-std
     reset of an attack) then takes that variant's TCRL policies: only the attack is new,
-    and the two attacks start from the same policies."""
+    and the two attacks start from the same policies; a reading with another network
+    width (ppo.*) takes a finished reading of that width's source policies, π_auth and
+    D_auth."""
+    names = [base.name for base in bases]
     best = None
-    for base in bases:
+    for base in bases[:names.index(run.name)] if run.name in names else bases:
         shared = shared_stages(run, base)
         folder = pipeline_run.run_folder(base.name) if shared else None
         if folder is None or not all(pipeline.is_finished(folder, s) for s in shared):
@@ -500,17 +511,17 @@ def start_from_nearest(run: Run, launch: tuple[str, ...] = (),
     """Create `run`'s folder with the stages it shares copied from the nearest of
     `bases` (`nearest_base`), when one has finished them; None (nothing done) otherwise,
     or when `run` was started already. `launch` are the settings given to every run of
-    the call (`--set`). Refuses if the two configurations differ anywhere but in `run`'s
-    overrides."""
+    the call (`--set`). Refuses if the two configurations differ anywhere but in the
+    two runs' overrides."""
     nearest = nearest_base(run, bases)
     if nearest is None or pipeline_run.run_folder(run.name) is not None:
         return None
-    _, reference, shared = nearest
+    base, reference, shared = nearest
     config = config_lib.parse_overrides([f"env={run.env}",
                                          f"run_root={pipeline_run.RUNS / run.name}",
                                          *run.overrides, *launch])
     theirs = config_lib.from_dict(json.loads((reference / config_lib.RUN_CONFIG).read_text()))
-    overridden = {o.partition("=")[0] for o in run.overrides} | {"run_root"}
+    overridden = {o.partition("=")[0] for o in (*run.overrides, *base.overrides)} | {"run_root"}
     differ = sorted({line.partition("=")[0] for line in set(config_lib.format_config(config)
                                                             .splitlines())
                      ^ set(config_lib.format_config(theirs).splitlines())} - overridden)

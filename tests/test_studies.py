@@ -24,7 +24,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 38
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 39
 
 
 def test_halved_perturbation_halves_each_range():
@@ -168,10 +168,17 @@ def _finished_stages(run_dir: pathlib.Path, stages) -> None:
                                               else "{}")
 
 
+def _run_dir(tmp_path: pathlib.Path, run: studies.Run) -> pathlib.Path:
+    """`run`'s folder under tmp_path, created with its configuration."""
+    from tcrl_jax import pipeline
+
+    return pipeline.run_dir_for(config_lib.parse_overrides(
+        [f"env={run.env}", f"run_root={tmp_path / run.name}", *run.overrides]))
+
+
 def test_a_variant_takes_the_stages_of_the_finished_variant_it_extends(tmp_path, monkeypatch):
     """The log-std reset of the β = 1, η = 3e-4 hopper reading takes that reading's TCRL
-    stage once it is finished, the reference's first three stages before; a variant
-    never takes stages from one with an override it lacks."""
+    stage once it is finished, the reference's first three stages before."""
     from tcrl_jax import pipeline
 
     monkeypatch.setattr(studies.pipeline_run, "RUNS", tmp_path)
@@ -181,16 +188,13 @@ def test_a_variant_takes_the_stages_of_the_finished_variant_it_extends(tmp_path,
     reset = runs["readings_hopper_fast_beta_1_eta_3e-4_reset_log_std"]
     bases = (study.reference, *study.runs)
     assert studies.shared_stages(reset, reading) == studies.STAGES[:4]
-    assert studies.shared_stages(reading, reset) == ()  # reset has an override reading lacks
-    assert studies.shared_stages(runs["readings_hopper_fast_beta_1"], reading) == ()
+    assert studies.shared_stages(reading, reset) == studies.STAGES[:4]  # either's overrides
+    assert studies.shared_stages(runs["readings_hopper_fast_beta_1"], reading) == (
+        studies.STAGES[:3])  # they differ in tcrl.eta alone
     assert studies.nearest_base(reset, bases) is None  # nothing here yet
 
-    def folder(run):
-        return pipeline.run_dir_for(config_lib.parse_overrides(
-            [f"env={run.env}", f"run_root={tmp_path / run.name}", *run.overrides]))
-
-    _finished_stages(folder(study.reference), studies.STAGES[:3])
-    reading_dir = folder(reading)
+    _finished_stages(_run_dir(tmp_path, study.reference), studies.STAGES[:3])
+    reading_dir = _run_dir(tmp_path, reading)
     _finished_stages(reading_dir, studies.STAGES[:3])
     (reading_dir / "tcrl").mkdir()  # started, not finished
     base, where, shared = studies.nearest_base(reset, bases)
@@ -204,14 +208,56 @@ def test_a_variant_takes_the_stages_of_the_finished_variant_it_extends(tmp_path,
     assert json.loads((run_dir / "config.json").read_text())["transfer"]["reset_log_std"] is True
 
 
-def test_a_run_comes_after_every_variant_it_can_take_stages_from():
+def test_a_reading_of_another_width_takes_the_stages_of_one_of_that_width(tmp_path,
+                                                                          monkeypatch):
+    """The defaults at 256 wide share no stage with the 64-wide reference run and the first
+    three with the 256-wide reading whose TCRL overrides they lack; the copy's
+    configuration is the defaults', not that reading's."""
+    from tcrl_jax import pipeline
+
+    monkeypatch.setattr(studies.pipeline_run, "RUNS", tmp_path)
+    study = studies.STUDIES["readings_hopper_cpu"]
+    runs = {run.name: run for run in study.runs}
+    wide = runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_1_hidden_256"]
+    defaults = runs["readings_hopper_cpu_hidden_256"]
+    bases = (study.reference, *study.runs)
+    assert studies.shared_stages(defaults, study.reference) == ()
+    assert studies.shared_stages(defaults, wide) == studies.STAGES[:3]
+    reference_dir = _run_dir(tmp_path, study.reference)
+    _finished_stages(reference_dir, studies.STAGES[:4])
+    assert studies.nearest_base(defaults, bases) is None  # no run of that width yet
+    wide_dir = _run_dir(tmp_path, wide)
+    _finished_stages(wide_dir, studies.STAGES[:3])
+    run_dir = studies.start_from_nearest(defaults, (), bases)
+    assert json.loads((run_dir / studies.pipeline_run.SHARED).read_text()) == {
+        "from": str(wide_dir), "stages": list(studies.STAGES[:3])}
+    assert all(pipeline.is_finished(run_dir, s) for s in studies.STAGES[:3])
+    config, narrow = (json.loads((d / "config.json").read_text())
+                      for d in (run_dir, reference_dir))
+    assert config["tcrl"] == narrow["tcrl"]  # the defaults' terms
+    assert config["ppo"] == {**narrow["ppo"], "hidden": [256, 256]}
+
+
+def test_a_run_takes_stages_only_from_one_listed_before_it(monkeypatch):
     """`run --unpack-dir` restores the carried runs in the study's order, and a run's
-    archive leaves out the stages it copied: the run it copied them from must be listed
-    before it. The reference run is restored first wherever it is listed, and on a tie
-    `nearest_base` takes it."""
+    archive leaves out the stages it copied: the run it copied them from must come
+    before it. With every run of every study finished, each takes its stages from its
+    reference or an earlier run, never a later one it shares more with."""
+    monkeypatch.setattr(studies.pipeline_run, "run_folder", lambda name: pathlib.Path(name))
+    monkeypatch.setattr(studies.pipeline, "is_finished", lambda folder, stage: True)
     for study in studies.STUDIES.values():
-        for index, run in enumerate(study.runs):
-            from_reference = len(studies.shared_stages(run, study.reference))
-            later = [other.name for other in study.runs[index + 1:]
-                     if len(studies.shared_stages(run, other)) > from_reference]
-            assert later == [], (run.name, later)
+        bases = (study.reference, *study.runs)
+        names = [base.name for base in bases]
+        for run in study.runs:
+            nearest = studies.nearest_base(run, bases)
+            if run.name == study.reference.name:
+                assert nearest is None  # the reference takes none
+            elif nearest is not None:
+                assert names.index(nearest[0].name) < names.index(run.name), run.name
+    fast = {run.name: run for run in studies.STUDIES["readings_hopper_fast"].runs}
+    reading = fast["readings_hopper_fast_beta_1_eta_3e-4"]
+    reset = fast["readings_hopper_fast_beta_1_eta_3e-4_reset_log_std"]
+    bases = (studies.HOPPER_FAST, *fast.values())
+    assert studies.shared_stages(reading, reset) == studies.STAGES[:4]  # listed after it
+    assert studies.nearest_base(reading, bases)[0] == studies.HOPPER_FAST
+    assert studies.nearest_base(reset, bases)[0] == reading
