@@ -176,17 +176,34 @@ def _run_dir(tmp_path: pathlib.Path, run: studies.Run) -> pathlib.Path:
         [f"env={run.env}", f"run_root={tmp_path / run.name}", *run.overrides]))
 
 
+def _study_here(tmp_path: pathlib.Path, monkeypatch,
+                name: str) -> tuple[studies.Study, dict, tuple]:
+    """Study `name` with its run folders under tmp_path: the study, its runs by name and
+    the runs it takes stages from (its reference first)."""
+    monkeypatch.setattr(studies.pipeline_run, "RUNS", tmp_path)
+    study = studies.STUDIES[name]
+    return study, {run.name: run for run in study.runs}, (study.reference, *study.runs)
+
+
+def _start_copied(run: studies.Run, bases: tuple, source: pathlib.Path,
+                  stages: tuple[str, ...]) -> pathlib.Path:
+    """`run`'s folder as `start_from_nearest` creates it, checked to hold `stages`
+    finished and recorded as copied from `source`."""
+    from tcrl_jax import pipeline
+
+    run_dir = studies.start_from_nearest(run, (), bases)
+    assert json.loads((run_dir / studies.pipeline_run.SHARED).read_text()) == {
+        "from": str(source), "stages": list(stages)}
+    assert all(pipeline.is_finished(run_dir, s) for s in stages)
+    return run_dir
+
+
 def test_a_variant_takes_the_stages_of_the_finished_variant_it_extends(tmp_path, monkeypatch):
     """The log-std reset of the β = 1, η = 3e-4 hopper reading takes that reading's TCRL
     stage once it is finished, the reference's first three stages before."""
-    from tcrl_jax import pipeline
-
-    monkeypatch.setattr(studies.pipeline_run, "RUNS", tmp_path)
-    study = studies.STUDIES["readings_hopper_fast"]
-    runs = {run.name: run for run in study.runs}
+    study, runs, bases = _study_here(tmp_path, monkeypatch, "readings_hopper_fast")
     reading = runs["readings_hopper_fast_beta_1_eta_3e-4"]
     reset = runs["readings_hopper_fast_beta_1_eta_3e-4_reset_log_std"]
-    bases = (study.reference, *study.runs)
     assert studies.shared_stages(reset, reading) == studies.STAGES[:4]
     assert studies.shared_stages(reading, reset) == studies.STAGES[:4]  # either's overrides
     assert studies.shared_stages(runs["readings_hopper_fast_beta_1"], reading) == (
@@ -201,10 +218,7 @@ def test_a_variant_takes_the_stages_of_the_finished_variant_it_extends(tmp_path,
     assert (base, shared) == (study.reference, studies.STAGES[:3])
     (reading_dir / "tcrl" / "summary.json").write_text("{}")
     assert studies.nearest_base(reset, bases) == (reading, reading_dir, studies.STAGES[:4])
-    run_dir = studies.start_from_nearest(reset, (), bases)
-    assert json.loads((run_dir / studies.pipeline_run.SHARED).read_text()) == {
-        "from": str(reading_dir), "stages": list(studies.STAGES[:4])}
-    assert all(pipeline.is_finished(run_dir, s) for s in studies.STAGES[:4])
+    run_dir = _start_copied(reset, bases, reading_dir, studies.STAGES[:4])
     assert json.loads((run_dir / "config.json").read_text())["transfer"]["reset_log_std"] is True
 
 
@@ -213,14 +227,9 @@ def test_a_reading_of_another_width_takes_the_stages_of_one_of_that_width(tmp_pa
     """The defaults at 256 wide share no stage with the 64-wide reference run and the first
     three with the 256-wide reading whose TCRL overrides they lack; the copy's
     configuration is the defaults', not that reading's."""
-    from tcrl_jax import pipeline
-
-    monkeypatch.setattr(studies.pipeline_run, "RUNS", tmp_path)
-    study = studies.STUDIES["readings_hopper_cpu"]
-    runs = {run.name: run for run in study.runs}
+    study, runs, bases = _study_here(tmp_path, monkeypatch, "readings_hopper_cpu")
     wide = runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_1_hidden_256"]
     defaults = runs["readings_hopper_cpu_hidden_256"]
-    bases = (study.reference, *study.runs)
     assert studies.shared_stages(defaults, study.reference) == ()
     assert studies.shared_stages(defaults, wide) == studies.STAGES[:3]
     reference_dir = _run_dir(tmp_path, study.reference)
@@ -228,10 +237,7 @@ def test_a_reading_of_another_width_takes_the_stages_of_one_of_that_width(tmp_pa
     assert studies.nearest_base(defaults, bases) is None  # no run of that width yet
     wide_dir = _run_dir(tmp_path, wide)
     _finished_stages(wide_dir, studies.STAGES[:3])
-    run_dir = studies.start_from_nearest(defaults, (), bases)
-    assert json.loads((run_dir / studies.pipeline_run.SHARED).read_text()) == {
-        "from": str(wide_dir), "stages": list(studies.STAGES[:3])}
-    assert all(pipeline.is_finished(run_dir, s) for s in studies.STAGES[:3])
+    run_dir = _start_copied(defaults, bases, wide_dir, studies.STAGES[:3])
     config, narrow = (json.loads((d / "config.json").read_text())
                       for d in (run_dir, reference_dir))
     assert config["tcrl"] == narrow["tcrl"]  # the defaults' terms
