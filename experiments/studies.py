@@ -438,6 +438,9 @@ STUDIES = {
             # (0.39): do the defaults' terms stall at that width too (0.17 at 64 wide)?
             # Its first three stages are that reading's.
             _hopper_cpu("hidden_256", "ppo.hidden=256,256"),
+            # And is β = 1 what made it selective at that width, or the width alone (the
+            # defaults' β = 0.1: 1.04 of PPO's source and 0.45 at 64 wide)?
+            _per_group_no_bonus("hidden_256", "ppo.hidden=256,256"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
