@@ -441,6 +441,10 @@ STUDIES = {
             # And is β = 1 what made it selective at that width, or the width alone (the
             # defaults' β = 0.1: 1.04 of PPO's source and 0.45 at 64 wide)?
             _per_group_no_bonus("hidden_256", "ppo.hidden=256,256"),
+            # β = 0.1 at 256 wide: 0.64 of the source, unselective (0.67). How strong a
+            # reverse term does the width bear (β = 3: 0.95 and 0.53 at 64 wide, kept off
+            # the feature net)?
+            _per_group_no_bonus("beta_3_hidden_256", "tcrl.beta=3", "ppo.hidden=256,256"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
