@@ -477,7 +477,7 @@ def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
     if not differ or run.env != base.env:
         return ()
     firsts = []
-    for override in sorted(differ):
+    for override in differ:
         key = override.partition("=")[0]
         first = next((stage for prefix, stage in FIRST_STAGE_READING.items()
                       if key == prefix or (prefix.endswith(".") and key.startswith(prefix))),
