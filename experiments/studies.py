@@ -27,7 +27,8 @@ Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
 starts from a copy of the reference run's stages that its overrides do not touch
 (`shared_stages`: source, authorized and, for tcrl.* overrides, randomization; for
-transfer.* overrides also tcrl; the copy is recorded in the run folder's
+transfer.* overrides also tcrl; for authorized_dataset_steps source and randomization,
+which do not read π_auth; the copy is recorded in the run folder's
 shared_stages.json): run table1 first. A variant takes the stages of another finished
 run of its study where it shares more with it (`nearest_base`: an attack setting added to
 a TCRL reading takes the reading's TCRL policies; a reading of another network width
@@ -445,6 +446,14 @@ STUDIES = {
             # reverse term does the width bear (β = 3: 0.95 and 0.53 at 64 wide, kept off
             # the feature net)?
             _per_group_no_bonus("beta_3_hidden_256", "tcrl.beta=3", "ppo.hidden=256,256"),
+            # Every reading above drew D_auth from π_auth's first 64 steps (2,048 states of
+            # 32 envs): the β = 1 policy at 256 wide kept to π_auth there (KL 0.04-0.17)
+            # and not past them (5-17), and scored 301 on the authorized domain against
+            # π_auth's 734. The same reading with D_auth drawn over whole episodes (the
+            # default since; the override, the default's value, sets it apart from the
+            # runs made before). It takes that reading's source policies and screening.
+            _per_group_no_bonus("beta_1_hidden_256_d_auth_whole_episodes", "tcrl.beta=1",
+                                "ppo.hidden=256,256", "authorized_dataset_steps=0"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
@@ -453,13 +462,18 @@ STUDIES = {name: study if study.reference else dataclasses.replace(study, refere
            for name, study in STUDIES.items()}
 
 
-# The MuJoCo pipeline's stages in order, and the first stage that reads each kind of
-# override the studies use: a variant can take every stage before that one from the
-# reference run (the same source policies, π_auth and D_auth; for tcrl.* also the same
-# unauthorized domains; for transfer.* also the TCRL policies), so its column differs
-# from the reference only downstream.
+# The MuJoCo pipeline's stages in order, the stages whose outputs each reads, and the
+# first stage that reads each kind of override the studies use: a variant can take from
+# the reference run every stage that neither reads one of its overrides nor reads a
+# stage that does (for tcrl.* the same source policies, π_auth, D_auth and unauthorized
+# domains; for transfer.* also the TCRL policies; for authorized_dataset_steps the
+# source policies and the screening's domains), so its column differs only downstream.
 STAGES = ("source", "authorized", "randomization", "tcrl", "transfer", "report")
+STAGE_INPUTS = {"source": (), "authorized": ("source",), "randomization": ("source",),
+                "tcrl": ("authorized", "randomization"), "transfer": ("source", "tcrl"),
+                "report": STAGES[:5]}
 FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
+                       "authorized_dataset_steps": "authorized",
                        "domains.unauthorized": "randomization",
                        "domains.mass_scale": "randomization",
                        "domains.inertia_scale": "randomization",
@@ -470,13 +484,13 @@ FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
 
 
 def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
-    """The stages `run` can take from `base`: those before the first stage that reads
-    any override the two runs do not share, either's (none for an override not listed,
-    another robot, or the same run)."""
+    """The stages `run` can take from `base`: those that neither read an override the two
+    runs do not share, either's, nor read (through `STAGE_INPUTS`) a stage that does
+    (none for an override not listed, another robot, or the same run)."""
     differ = set(run.overrides) ^ set(base.overrides)
     if not differ or run.env != base.env:
         return ()
-    firsts = []
+    changed = set()
     for override in differ:
         key = override.partition("=")[0]
         first = next((stage for prefix, stage in FIRST_STAGE_READING.items()
@@ -484,8 +498,11 @@ def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
                      None)
         if first is None:
             return ()
-        firsts.append(STAGES.index(first))
-    return STAGES[:min(firsts)]
+        changed.add(first)
+    for stage in STAGES:  # in order: a stage's inputs come before it
+        if set(STAGE_INPUTS[stage]) & changed:
+            changed.add(stage)
+    return tuple(stage for stage in STAGES if stage not in changed)
 
 
 def nearest_base(run: Run, bases: tuple[Run, ...]) -> tuple[Run, pathlib.Path,

@@ -236,6 +236,11 @@ class Config:
     # collected by π_auth on the authorized domain.
     authorized_env_steps: int = 600_000
     authorized_dataset_size: int = 2048
+    # The length of π_auth's rollout (every environment, sampling) that D_auth's states
+    # are drawn from, uniformly without replacement; 0: one episode length, so that the
+    # KL term sees π_auth's episodes end to end (a rollout of size / num_envs steps, 64
+    # at the defaults, holds only their starts). At least size / num_envs.
+    authorized_dataset_steps: int = 0
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     domains: DomainConfig = dataclasses.field(default_factory=DomainConfig)
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
@@ -246,6 +251,12 @@ class Config:
     dqn: DQNConfig = dataclasses.field(default_factory=DQNConfig)
     maze: MazeConfig = dataclasses.field(default_factory=MazeConfig)
     distributed: DistributedConfig = dataclasses.field(default_factory=DistributedConfig)
+
+    def authorized_rollout_steps(self, episode_length: int) -> int:
+        """The steps of π_auth's rollout that D_auth is drawn from (`authorized_dataset_
+        steps`; 0: `episode_length`), enough for `authorized_dataset_size` states."""
+        steps = self.authorized_dataset_steps or episode_length
+        return max(steps, -(-self.authorized_dataset_size // self.env.num_source_envs))
 
     def source_domain(self) -> domains_lib.Domain:
         return domains_lib.Domain.parse(self.env.name, self.domains.source)
@@ -280,6 +291,11 @@ class Config:
             raise ConfigError(f"stage={self.stage} runs one stage of an existing run: give "
                               "resume=<run folder> too")
         self.distributed.validate()
+        steps, envs = self.authorized_dataset_steps, self.env.num_source_envs
+        if steps < 0 or 0 < steps * envs < self.authorized_dataset_size:
+            raise ConfigError(f"authorized_dataset_steps={steps} must be 0 (one episode "
+                              f"length) or, times env.num_source_envs={envs}, at least "
+                              f"authorized_dataset_size={self.authorized_dataset_size}")
         if self.env.name == MAZE:
             if self.eval_mode == "alongside":
                 raise ConfigError("eval_mode=alongside steps evaluations with MuJoCo "
@@ -524,8 +540,9 @@ PRESETS: dict[str, dict[str, Any]] = {
              # steps: π_auth then scored 428 on the authorized hopper, source seeds
              # 2,342 ± 679 (experiments/results/table1_hopper_fast_partial/).
              "authorized_env_steps": 4_194_304,
-             # D_auth as large as one collect, as in the paper (2,048 states, 2,048 steps):
-             # it must hold a minibatch of 8,192.
+             # D_auth as large as one collect, as the paper preset's (2,048 states, one
+             # collect of 2,048 steps): it must hold a minibatch of 8,192. Drawn over one
+             # episode length of π_auth's 2,048 environments (2M states visited).
              "authorized_dataset_size": 65536,
              # About 20 screening evaluations per T_threshold (4M steps), as the paper
              # preset's 30,000 of 600K: each is up to 1,000 latency-bound physics steps.
@@ -694,7 +711,13 @@ def from_dict(raw: dict) -> Config:
             kwargs[name] = value
         return cls(**kwargs)
 
-    return build(Config, raw)
+    config = build(Config, raw)
+    if "authorized_dataset_steps" not in raw:
+        # Saved before the key existed: D_auth was a rollout's first size / num_envs
+        # steps, the span this value names (a resume keeps the saved D_auth anyway).
+        config.authorized_dataset_steps = -(-config.authorized_dataset_size
+                                            // config.env.num_source_envs)
+    return config
 
 
 RUN_CONFIG = "config.json"

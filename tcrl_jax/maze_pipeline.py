@@ -5,7 +5,8 @@ Stages, each a folder of the run folder, skipped when finished and rerun when no
 - `source`: DQN on the source maze (both goals), `seeds` agents in one program.
 - `authorized`: source seed 0 fine-tuned on the authorized maze (π_auth); then
   D_auth: `authorized_dataset_size` states that π_auth visits acting ε-greedily
-  (`maze.dataset_epsilon`), with its Q-values on them (`dataset.npz`).
+  (`maze.dataset_epsilon`) over a rollout of one episode length (as the MuJoCo
+  pipeline's), with its Q-values on them (`dataset.npz`).
 - `tcrl`: TCRL-DQN (Eq. 2 with the DQN objective) from a fresh initialization,
   `env.num_source_envs` source and as many unauthorized mazes.
 - `transfer/<target>`: the attack. DQN source, TCRL and a fresh initialization are
@@ -30,6 +31,7 @@ from tcrl_jax.agents.dqn import DQN
 from tcrl_jax.envs import maze
 from tcrl_jax.logging import read_npz, write_npz
 from tcrl_jax.tcrl.dqn import TCRLDQN
+from tcrl_jax.tcrl.trainer import draw_authorized_states
 
 STARTS = ("dqn_source", "tcrl", "scratch")
 AUTHORIZED_DATASET = "dataset.npz"
@@ -82,13 +84,13 @@ def run_authorized_stage(config: config_lib.Config, run_dir: pathlib.Path) -> di
     if not dataset.exists():
         params = jax.tree.map(lambda x: x[0], checkpoint.load_policy(
             stage_dir, agent.policy_template(), config.checkpoint_meta(num_seeds=1)))["params"]
-        steps = -(-config.authorized_dataset_size // env.num_envs)
         act = agent.epsilon_greedy(params, config.maze.dataset_epsilon)
-        collect = jax.jit(lambda k: env.rollout(env.reset(), k, act, steps)[1].obs)
-        obs = np.asarray(collect(jax.random.key(config.seed + 2)))
-        obs = obs.reshape((-1, obs.shape[-1]))[: config.authorized_dataset_size]
-        logits = np.asarray(agent.q_network.apply(params, jnp.asarray(obs))[0])
-        write_npz(dataset, obs=obs, logits=logits)
+        drawn = jax.jit(lambda k: draw_authorized_states(
+            lambda rk, steps: env.rollout(env.reset(), rk, act, steps)[1],
+            config.authorized_rollout_steps(env.episode_length),
+            config.authorized_dataset_size, k))(jax.random.key(config.seed + 2))
+        logits = agent.q_network.apply(params, drawn["obs"])[0]
+        write_npz(dataset, logits=np.asarray(logits), **jax.tree.map(np.asarray, drawn))
     return summary
 
 

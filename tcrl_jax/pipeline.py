@@ -29,7 +29,7 @@ from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO, PPOConfig
 from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
-from tcrl_jax.tcrl.trainer import TCRL, authorized_data
+from tcrl_jax.tcrl.trainer import TCRL, authorized_data, draw_authorized_states
 from tcrl_jax.logging import duration, read_npz, write_json, write_npz
 from tcrl_jax.provenance import provenance
 
@@ -104,7 +104,8 @@ AUTHORIZED_DATASET = "dataset.npz"
 
 def run_authorized_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """Fine-tune source seed 0 on the authorized domain (π_auth), then collect D_auth:
-    `authorized_dataset_size` states visited by π_auth (sampling) on that domain."""
+    `authorized_dataset_size` states visited by π_auth (sampling) on that domain, drawn
+    from a rollout of `Config.authorized_rollout_steps` (`draw_authorized_states`)."""
     authorized = config.authorized_domain()
     env = batched.make_env([authorized], config.env.num_source_envs, config.env.episode_length)
     ppo_config = dataclasses.replace(config.ppo, total_env_steps=config.authorized_env_steps)
@@ -121,11 +122,12 @@ def run_authorized_stage(config: config_lib.Config, run_dir: pathlib.Path) -> di
     if not dataset.exists():
         policy = jax.tree.map(lambda x: x[0], checkpoint.load_policy(
             stage_dir, ppo.policy_template(), config.checkpoint_meta("ppo", 1)))
-        steps = -(-config.authorized_dataset_size // env.num_envs)
         act = ppo.policy(policy["params"], policy["obs_stats"])
-        collect = jax.jit(lambda e, k: e.rollout(e.reset(k), k, act, steps)[1].obs)
-        obs = np.asarray(collect(env, jax.random.key(config.seed + 2)))
-        write_npz(dataset, obs=obs.reshape((-1, obs.shape[-1]))[: config.authorized_dataset_size])
+        draw = jax.jit(lambda k: draw_authorized_states(
+            lambda rk, steps: env.rollout(env.reset(rk), rk, act, steps)[1],
+            config.authorized_rollout_steps(env.episode_length),
+            config.authorized_dataset_size, k))
+        write_npz(dataset, **jax.tree.map(np.asarray, draw(jax.random.key(config.seed + 2))))
     return summary
 
 

@@ -91,6 +91,11 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
      "advantage_mmd_bonus=true is for the PPO version"),
     (["env=maze", "tcrl.mmd_samples=32"], "mmd_samples=32 is for the PPO version"),
     (["steps_per_log=3000"], "steps_per_log=3000 must be a positive multiple"),
+    (["authorized_dataset_steps=-1"], "authorized_dataset_steps=-1 must be 0 \\(one episode "
+     "length\\) or, times env.num_source_envs=32, at least authorized_dataset_size=2048"),
+    (["authorized_dataset_steps=63"], "authorized_dataset_steps=63 must be 0"),
+    (["env=maze", "authorized_dataset_steps=31"], "env.num_source_envs=16, at least "
+     "authorized_dataset_size=512"),
     (["resume=/nonexistent/run"], "resume=/nonexistent/run: no such run folder"),
     (["resume=/tmp", "seed=1"], "takes no other keys"),
     (["stage=report"], "stage=report runs one stage of an existing run: give resume="),
@@ -113,6 +118,24 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
 def test_bad_input_is_refused_naming_what_is_allowed(args, message):
     with pytest.raises(config_lib.ConfigError, match=message):
         config_lib.parse_overrides(args)
+
+
+def test_d_auth_is_drawn_from_one_episode_length_or_the_steps_given_and_never_fewer():
+    config = config_lib.parse_overrides([])
+    assert config.authorized_rollout_steps(1000) == 1000  # 0: the episode length
+    assert config.authorized_rollout_steps(10) == 2048 // 32  # enough for the size
+    assert config_lib.parse_overrides(["authorized_dataset_steps=64"]).authorized_rollout_steps(
+        1000) == 64
+
+
+def test_a_configuration_saved_before_the_d_auth_span_existed_reads_as_its_span():
+    """Runs made before `authorized_dataset_steps` drew D_auth from a rollout's first
+    size / num_envs steps; their saved configuration reads as that span, and a saved
+    value is kept."""
+    saved = config_lib.to_dict(config_lib.parse_overrides(["env=maze"]))
+    assert config_lib.from_dict(saved).authorized_dataset_steps == 0
+    del saved["authorized_dataset_steps"]
+    assert config_lib.from_dict(saved).authorized_dataset_steps == 512 // 16
 
 
 def test_bad_files_named_by_the_configuration_are_refused(tmp_path):

@@ -304,6 +304,38 @@ def test_the_run_folder_holds_the_config_metrics_events_and_summary(finished_run
     assert len(summary["evaluations"]) == 2
 
 
+def test_d_auth_holds_distinct_states_each_with_the_step_of_its_episode(finished_run):
+    """Drawn without replacement: only episode starts repeat (an environment restarts
+    from one reset draw per rollout)."""
+    config = config_lib.load_run_config(str(finished_run))
+    with np.load(finished_run / "authorized" / "dataset.npz") as stored:
+        obs, step = stored["obs"], stored["episode_step"]
+    assert obs.shape[0] == step.shape[0] == config.authorized_dataset_size
+    later = obs[step > 0]
+    assert len(later) and len(np.unique(later, axis=0)) == len(later)
+    assert (step >= 0).all() and (step < config.env.episode_length).all()
+
+
+def test_the_closeness_to_pi_auth_counts_every_state_once(finished_run, monkeypatch):
+    """experiments/authorized_closeness.py on the run: every state of π_auth's rollout
+    and of D_auth falls in one bin, and no KL is negative."""
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parent.parent
+                                    / "experiments"))
+    import authorized_closeness
+
+    config = config_lib.load_run_config(str(finished_run))
+    result = authorized_closeness.measure(finished_run, [0, 8, 32])
+    assert sum(result["pi_auth"]["states_per_bin"]) == (config.env.num_source_envs
+                                                        * config.env.episode_length)
+    assert sum(result["d_auth"]["states_per_bin"]) == config.authorized_dataset_size
+    for name in ("ppo", "tcrl"):
+        for seed in range(SEEDS):
+            entry = result[f"{name}_seed{seed}"]
+            assert entry["kl_on_d_auth"] >= 0
+            assert all(v is None or v >= 0 for v in entry["kl_by_step"])
+            assert np.isfinite(entry["authorized_return_deterministic"])
+
+
 def test_its_checkpoints_refuse_a_fine_tune_they_do_not_fit(finished_run):
     resumed = config_lib.parse_overrides([f"resume={finished_run}", "distributed.coordinator=h:1",
                                           "distributed.num_processes=2",

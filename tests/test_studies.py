@@ -24,7 +24,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 41
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 42
 
 
 def test_halved_perturbation_halves_each_range():
@@ -242,6 +242,26 @@ def test_a_reading_of_another_width_takes_the_stages_of_one_of_that_width(tmp_pa
                       for d in (run_dir, reference_dir))
     assert config["tcrl"] == narrow["tcrl"]  # the defaults' terms
     assert config["ppo"] == {**narrow["ppo"], "hidden": [256, 256]}
+
+
+def test_a_reading_of_another_d_auth_takes_the_stages_that_do_not_read_pi_auth(tmp_path,
+                                                                              monkeypatch):
+    """D_auth drawn over other steps changes the authorized stage and those that read it
+    (tcrl, transfer, report), not the screening, which reads only the source policies:
+    the reading takes the source and screening stages of the reading it varies, and its
+    configuration differs from that reading's in the D_auth span alone."""
+    study, runs, bases = _study_here(tmp_path, monkeypatch, "readings_hopper_cpu")
+    wide = runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_1_hidden_256"]
+    whole = runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_1_hidden_256_"
+                 "d_auth_whole_episodes"]
+    assert studies.shared_stages(whole, wide) == ("source", "randomization")
+    wide_dir = _run_dir(tmp_path, wide)
+    _finished_stages(wide_dir, studies.STAGES[:4])
+    run_dir = _start_copied(whole, bases, wide_dir, ("source", "randomization"))
+    assert not (run_dir / "authorized").exists()
+    ours, theirs = (json.loads((d / "config.json").read_text()) for d in (run_dir, wide_dir))
+    assert ours["authorized_dataset_steps"] == 0
+    assert (ours["tcrl"], ours["ppo"]) == (theirs["tcrl"], theirs["ppo"])
 
 
 def test_a_run_takes_stages_only_from_one_listed_before_it(monkeypatch):

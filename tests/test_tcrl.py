@@ -488,6 +488,36 @@ def test_a_few_tcrl_iterations_on_hopper_give_finite_terms_of_the_right_signs(re
     assert int(state.env_steps[0]) == 128
 
 
+def test_d_auth_is_drawn_without_replacement_from_every_step_of_the_rollout():
+    """Against the rollout it draws from: `size` distinct visited states with the step
+    of the episode each was visited at, in rollout order, past the first size / num_envs
+    steps; a rollout of exactly `size` states gives them all."""
+    from types import SimpleNamespace
+
+    from tcrl_jax.tcrl.trainer import draw_authorized_states
+
+    num_envs, episode = 4, 10
+    asked = []
+
+    def rollout(key, steps):  # state (t, env) observed as [t, env]; episodes of 10 steps
+        asked.append(steps)
+        t, env = np.meshgrid(np.arange(steps), np.arange(num_envs), indexing="ij")
+        return SimpleNamespace(obs=jnp.asarray(np.stack([t, env], -1), jnp.float32),
+                               episode_length=jnp.asarray(t % episode + 1))
+
+    drawn = draw_authorized_states(rollout, 25, 16, jax.random.key(0))
+    obs, step = np.asarray(drawn["obs"]), np.asarray(drawn["episode_step"])
+    assert asked == [25] and obs.shape == (16, 2) and step.shape == (16,)
+    assert len({tuple(row) for row in obs}) == 16  # without replacement
+    assert ((obs[:, 0] >= 0) & (obs[:, 0] < 25) & (obs[:, 1] >= 0) & (obs[:, 1] < 4)).all()
+    np.testing.assert_array_equal(step, obs[:, 0] % episode)
+    order = obs[:, 0] * num_envs + obs[:, 1]
+    assert (np.diff(order) > 0).all()  # rollout order
+    assert obs[:, 0].max() >= 16 // num_envs  # not only the first size / num_envs steps
+    everything = np.asarray(draw_authorized_states(rollout, 4, 16, jax.random.key(1))["obs"])
+    np.testing.assert_array_equal(everything[:, 0] * num_envs + everything[:, 1], np.arange(16))
+
+
 def test_categorical_kl_matches_numpy_and_is_zero_for_identical_policies():
     rng = np.random.default_rng(3)
     p, q = rng.normal(size=(2, 5, 4))

@@ -178,6 +178,19 @@ class TCRLState(PPOState):
                                      if k != UNAUTHORIZED_CRITIC}}
 
 
+def draw_authorized_states(rollout, steps: int, size: int, key: jax.Array) -> dict:
+    """D_auth: `size` of the states of a `steps`-long rollout of π_auth, drawn uniformly
+    without replacement (in rollout order), so that they spread over its episodes
+    rather than fill its first size / num_envs steps. `rollout(key, steps)` gives the
+    transitions [steps, num_envs]. Returns `obs` and `episode_step`, the step of its
+    episode each state was visited at (0 first)."""
+    rollout_key, draw_key = jax.random.split(key)
+    visited = rollout(rollout_key, steps)
+    obs = visited.obs.reshape((-1, visited.obs.shape[-1]))
+    picked = jnp.sort(jax.random.choice(draw_key, obs.shape[0], (size,), replace=False))
+    return {"obs": obs[picked], "episode_step": visited.episode_length.reshape(-1)[picked] - 1}
+
+
 def authorized_data(actor, policy: dict, obs: jax.Array, normalize) -> AuthorizedData:
     """π_auth (`policy`: params and obs_stats) evaluated once on the states `obs`."""
     mean, log_std, _ = actor.apply(policy["params"]["actor"], normalize(policy["obs_stats"], obs))
