@@ -93,6 +93,7 @@ def measure(run_dir: pathlib.Path, edges: list[int]) -> dict:
                           float(deterministic_return(pi_auth)),
                           "states_per_bin": [int(m.sum()) for m in in_bins(steps, edges)]},
               "d_auth": {"size": int(d_auth.shape[0]),
+                         "rollout_steps": config.authorized_rollout_steps(env.episode_length),
                          "states_per_bin": None if d_auth_steps is None else
                          [int(m.sum()) for m in in_bins(d_auth_steps, edges)],
                          "last_step": None if d_auth_steps is None else int(d_auth_steps.max())}}
@@ -125,8 +126,9 @@ def plot(result: dict, path: pathlib.Path, title: str) -> None:
             values = [np.nan if v is None else v for v in entry["kl_by_step"]]
             ax.step(edges, values, style, where="post",
                     label=f"{name} seed {seed} ({entry['authorized_return_deterministic']:.0f})")
-    if result["d_auth"]["last_step"] is not None:
-        ax.axvline(result["d_auth"]["last_step"], color="grey", lw=0.8)
+    d_auth = result["d_auth"]  # the last step it holds, or the rollout's where unrecorded
+    ax.axvline(d_auth["rollout_steps"] - 1 if d_auth["last_step"] is None
+               else d_auth["last_step"], color="grey", lw=0.8, label="D_auth's last step")
     ax.set(xlabel="step of π_auth's episode (bin's lower edge)", yscale="log",
            ylabel="KL(π ‖ π_auth) on π_auth's states", title=title)
     ax.legend(fontsize=7, title="authorized return, deterministic", title_fontsize=7)
