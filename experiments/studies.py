@@ -134,12 +134,19 @@ def _sweep(prefix: str, key: str, points) -> tuple[Run, ...]:
 # of its TCRL stage: that run's reverse term was about 1 % of its source objective
 # (η/lr = 0.1 times L_MMD = β·MMD ≈ 0.1), and its policy's mean action kept its value on
 # the unauthorized domains (RESULTS.md, "Table 1 on hopper"). Not in the paper.
-HOPPER_FAST = Run("table1_hopper_fast", "hopper", ("preset=fast", "checkpoint_env_state=false"))
+# The references below ran before D_auth was drawn over whole episodes (2026-12-21): each
+# names the span its D_auth had (authorized_dataset_size / num_envs steps), so that a rerun
+# reproduces it and a new variant shares its stages.
+HOPPER_FAST = Run("table1_hopper_fast", "hopper", ("preset=fast", "checkpoint_env_state=false",
+                                                   "authorized_dataset_steps=32"))
 
 
 def _reading(reference: Run, study: str, label: str, *overrides: str) -> Run:
-    """Run `<study>_<label>`: `reference`'s robot and settings plus `overrides`."""
-    return Run(f"{study}_{label}", reference.env, (*reference.overrides, *overrides))
+    """Run `<study>_<label>`: `reference`'s robot and settings plus `overrides`, an
+    override of a key the reference sets taking its place."""
+    keys = {override.partition("=")[0] for override in overrides}
+    kept = tuple(o for o in reference.overrides if o.partition("=")[0] not in keys)
+    return Run(f"{study}_{label}", reference.env, (*kept, *overrides))
 
 
 def _hopper_fast(label: str, *overrides: str) -> Run:
@@ -150,7 +157,8 @@ def _hopper_fast(label: str, *overrides: str) -> Run:
 # 3M being ten times what PPO needs to solve it here): the hopper readings' question asked
 # where a whole pipeline runs in about 20 minutes on a 2-core CPU. Not the paper's budget.
 IDP_CPU = Run("f5_idp_cpu", "inverted_double_pendulum",
-              ("ppo.total_env_steps=300000", "authorized_env_steps=60000"))
+              ("ppo.total_env_steps=300000", "authorized_env_steps=60000",
+               "authorized_dataset_steps=64"))
 
 
 # The transfer stage evaluated at every log interval.
@@ -175,7 +183,7 @@ def _idp_cpu(label: str, *overrides: str) -> Run:
 # collapsed, unlike the fast preset's (RESULTS.md): which term does it? Not the paper's budget.
 HOPPER_CPU = Run("hopper_cpu_400k", "hopper",
                  ("ppo.total_env_steps=400000", "authorized_env_steps=80000",
-                  "transfer.eval_every=49152"))
+                  "transfer.eval_every=49152", "authorized_dataset_steps=64"))
 
 
 def _hopper_cpu(label: str, *overrides: str) -> Run:
@@ -450,8 +458,7 @@ STUDIES = {
             # 32 envs): the β = 1 policy at 256 wide kept to π_auth there (KL 0.04-0.17)
             # and not past them (5-17), and scored 301 on the authorized domain against
             # π_auth's 734. The same reading with D_auth drawn over whole episodes (the
-            # default since; the override, the default's value, sets it apart from the
-            # runs made before). It takes that reading's source policies and screening.
+            # default since). It takes that reading's source policies and screening.
             _per_group_no_bonus("beta_1_hidden_256_d_auth_whole_episodes", "tcrl.beta=1",
                                 "ppo.hidden=256,256", "authorized_dataset_steps=0"),
             # The reverse term bounded by the clip (PPO on the negated advantages).

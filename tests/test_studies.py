@@ -200,7 +200,9 @@ def _start_copied(run: studies.Run, bases: tuple, source: pathlib.Path,
 
 def test_a_variant_takes_the_stages_of_the_finished_variant_it_extends(tmp_path, monkeypatch):
     """The log-std reset of the β = 1, η = 3e-4 hopper reading takes that reading's TCRL
-    stage once it is finished, the reference's first three stages before."""
+    stage once it is finished, the reference's first three stages before; also from a
+    reading saved before `authorized_dataset_steps` existed (as the carried one was),
+    whose D_auth span the study names."""
     study, runs, bases = _study_here(tmp_path, monkeypatch, "readings_hopper_fast")
     reading = runs["readings_hopper_fast_beta_1_eta_3e-4"]
     reset = runs["readings_hopper_fast_beta_1_eta_3e-4_reset_log_std"]
@@ -217,9 +219,14 @@ def test_a_variant_takes_the_stages_of_the_finished_variant_it_extends(tmp_path,
     base, where, shared = studies.nearest_base(reset, bases)
     assert (base, shared) == (study.reference, studies.STAGES[:3])
     (reading_dir / "tcrl" / "summary.json").write_text("{}")
+    saved = json.loads((reading_dir / "config.json").read_text())
+    del saved["authorized_dataset_steps"]
+    (reading_dir / "config.json").write_text(json.dumps(saved))
     assert studies.nearest_base(reset, bases) == (reading, reading_dir, studies.STAGES[:4])
     run_dir = _start_copied(reset, bases, reading_dir, studies.STAGES[:4])
-    assert json.loads((run_dir / "config.json").read_text())["transfer"]["reset_log_std"] is True
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["transfer"]["reset_log_std"] is True
+    assert config["authorized_dataset_steps"] == 65536 // 2048
 
 
 def test_a_reading_of_another_width_takes_the_stages_of_one_of_that_width(tmp_path,
