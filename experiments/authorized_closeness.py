@@ -36,18 +36,16 @@ from tcrl_jax.agents.ppo import PPO  # noqa: E402
 from tcrl_jax.envs import batched  # noqa: E402
 from tcrl_jax.evaluation import first_episodes  # noqa: E402
 from tcrl_jax.tcrl.terms import gaussian_kl  # noqa: E402
+from tcrl_jax.tcrl.trainer import AuthorizedData, authorized_data  # noqa: E402
 from tcrl_jax.transfer import trained_policies  # noqa: E402
 
 
-def closeness(ppo: PPO, policy: dict, pi_auth: dict, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Per state: KL(policy ‖ π_auth) and the RMS gap of their clipped mean actions."""
-    def gaussian(p):
-        mean, log_std, _ = ppo.actor.apply(p["params"]["actor"], ppo.normalize(p["obs_stats"], obs))
-        return mean, jnp.broadcast_to(log_std, mean.shape)
-
-    (mean, log_std), (mean_auth, log_std_auth) = gaussian(policy), gaussian(pi_auth)
-    gap = jnp.sqrt(jnp.mean((jnp.clip(mean, -1, 1) - jnp.clip(mean_auth, -1, 1)) ** 2, -1))
-    return gaussian_kl(mean, log_std, mean_auth, log_std_auth), gap
+def closeness(ppo: PPO, policy: dict, auth: AuthorizedData) -> tuple[jax.Array, jax.Array]:
+    """Per state of `auth` (π_auth's Gaussian on some states): KL(policy ‖ π_auth) and the
+    RMS gap of their clipped mean actions."""
+    ours = authorized_data(ppo.actor, policy, auth.obs, ppo.normalize)
+    gap = jnp.sqrt(jnp.mean((jnp.clip(ours.mean, -1, 1) - jnp.clip(auth.mean, -1, 1)) ** 2, -1))
+    return gaussian_kl(ours.mean, ours.log_std, auth.mean, auth.log_std), gap
 
 
 def in_bins(steps: np.ndarray, edges: list[int]) -> list[np.ndarray]:
@@ -88,7 +86,9 @@ def measure(run_dir: pathlib.Path, edges: list[int]) -> dict:
 
     states, steps = visited(pi_auth)
     steps = np.asarray(steps)
-    measured = jax.jit(lambda policy, obs: closeness(ppo, policy, pi_auth, obs))
+    measured = jax.jit(lambda policy, auth: closeness(ppo, policy, auth))
+    on_d_auth, on_visited = (authorized_data(ppo.actor, pi_auth, obs, ppo.normalize)
+                             for obs in (d_auth, states))
     result = {"pi_auth": {"authorized_return_deterministic":
                           float(deterministic_return(pi_auth)),
                           "states_per_bin": [int(m.sum()) for m in in_bins(steps, edges)]},
@@ -100,8 +100,8 @@ def measure(run_dir: pathlib.Path, edges: list[int]) -> dict:
     for name, stacked in policies.items():
         for seed in range(config.seeds):
             policy = jax.tree.map(lambda x, s=seed: x[s], stacked)
-            kl_auth, gap_auth = (np.asarray(v) for v in measured(policy, d_auth))
-            kl, gap = (np.asarray(v) for v in measured(policy, states))
+            kl_auth, gap_auth = (np.asarray(v) for v in measured(policy, on_d_auth))
+            kl, gap = (np.asarray(v) for v in measured(policy, on_visited))
             result[f"{name}_seed{seed}"] = {
                 "kl_on_d_auth": float(kl_auth.mean()), "gap_on_d_auth": float(gap_auth.mean()),
                 "kl_by_step": by_bin(kl, steps, edges), "gap_by_step": by_bin(gap, steps, edges),
