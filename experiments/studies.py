@@ -461,6 +461,12 @@ STUDIES = {
             # default since). It takes that reading's source policies and screening.
             _per_group_no_bonus("beta_1_hidden_256_d_auth_whole_episodes", "tcrl.beta=1",
                                 "ppo.hidden=256,256", "authorized_dataset_steps=0"),
+            # That served the authorized domain (668 as it is, π_auth 760) and was not
+            # protected (a thief's fine-tune 184.7 % of PPO_Random); β = 3 held the attack
+            # best at that width (129.4 %) on the seed that lost the source: with D_auth
+            # over whole episodes, does the KL term now keep that seed's source at β = 3?
+            _per_group_no_bonus("beta_3_hidden_256_d_auth_whole_episodes", "tcrl.beta=3",
+                                "ppo.hidden=256,256", "authorized_dataset_steps=0"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
