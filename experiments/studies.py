@@ -467,6 +467,16 @@ STUDIES = {
             # over whole episodes, does the KL term now keep that seed's source at β = 3?
             _per_group_no_bonus("beta_3_hidden_256_d_auth_whole_episodes", "tcrl.beta=3",
                                 "ppo.hidden=256,256", "authorized_dataset_steps=0"),
+            # It kept the source on every seed (1.10) and was less protected (205.6 %): as
+            # they are, β = 1 and β = 3 score on their 8 training domains 0.88 and 0.80 of
+            # what PPO's source return predicts, on fresh ones 1.04 and 1.05
+            # (protection_check.py). With α = 1 capping L_MMD, β = 3 (L_MMD 0.7) leaves
+            # the reverse step at 0.07 of the main one (η / lr = 0.1): 3.3x that
+            # (η = 1e-4), to see whether it reaches fresh domains while the
+            # whole-episode anchor holds the source.
+            _per_group_no_bonus("beta_3_eta_1e-4_hidden_256_d_auth_whole_episodes",
+                                "tcrl.beta=3", "tcrl.eta=1e-4", "ppo.hidden=256,256",
+                                "authorized_dataset_steps=0"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
