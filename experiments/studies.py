@@ -141,11 +141,16 @@ HOPPER_FAST = Run("table1_hopper_fast", "hopper", ("preset=fast", "checkpoint_en
                                                    "authorized_dataset_steps=32"))
 
 
+def _key(override: str) -> str:
+    """The configuration key of a `key=value` override (or of a `format_config` line)."""
+    return override.partition("=")[0]
+
+
 def _reading(reference: Run, study: str, label: str, *overrides: str) -> Run:
     """Run `<study>_<label>`: `reference`'s robot and settings plus `overrides`, an
     override of a key the reference sets taking its place."""
-    keys = {override.partition("=")[0] for override in overrides}
-    kept = tuple(o for o in reference.overrides if o.partition("=")[0] not in keys)
+    keys = {_key(override) for override in overrides}
+    kept = tuple(o for o in reference.overrides if _key(o) not in keys)
     return Run(f"{study}_{label}", reference.env, (*kept, *overrides))
 
 
@@ -515,7 +520,7 @@ def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
         return ()
     changed = set()
     for override in differ:
-        key = override.partition("=")[0]
+        key = _key(override)
         first = next((stage for prefix, stage in FIRST_STAGE_READING.items()
                       if key == prefix or (prefix.endswith(".") and key.startswith(prefix))),
                      None)
@@ -568,8 +573,8 @@ def start_from_nearest(run: Run, launch: tuple[str, ...] = (),
                                          f"run_root={pipeline_run.RUNS / run.name}",
                                          *run.overrides, *launch])
     theirs = config_lib.from_dict(json.loads((reference / config_lib.RUN_CONFIG).read_text()))
-    overridden = {o.partition("=")[0] for o in (*run.overrides, *base.overrides)} | {"run_root"}
-    differ = sorted({line.partition("=")[0] for line in set(config_lib.format_config(config)
+    overridden = {_key(o) for o in (*run.overrides, *base.overrides)} | {"run_root"}
+    differ = sorted({_key(line) for line in set(config_lib.format_config(config)
                                                             .splitlines())
                      ^ set(config_lib.format_config(theirs).splitlines())} - overridden)
     if differ:
