@@ -17,7 +17,8 @@ unauthorized groups while PPO scores as it does on the source; if its low return
 on the domains it trained on but not on fresh ones, the protection does not generalize
 over the randomization ranges. Writes protection_<tag>.json and a plot. `--table` puts
 earlier results side by side (protection_<NAME>.json and .md), with each unauthorized
-group's selectivity: TCRL/PPO there over TCRL/PPO on the source.
+group's selectivity: TCRL/PPO there over TCRL/PPO on the source, and its bootstrap
+interval over seeds and domains.
 """
 
 from __future__ import annotations
@@ -140,13 +141,55 @@ def plot(result: dict, path: pathlib.Path, title: str) -> None:
 
 UNAUTHORIZED_GROUPS = ("unauthorized_training", "accepted_unused", "rejected",
                        "transfer_targets")
+INTERVAL_LEVEL = 0.9
+
+
+def domain_weights(count: int, per_group: int) -> np.ndarray:
+    """How many of a group's `per_group` evaluation environments play each of its `count`
+    domains (they cycle through them, `evaluate_groups`)."""
+    if not 1 <= count <= per_group:
+        raise ValueError(f"{count} domain(s) evaluated on {per_group} environment(s): each "
+                         "domain needs at least one")
+    return np.bincount(np.arange(per_group) % count, minlength=count)
+
+
+def selectivity_interval(groups: dict, group: str, per_group: int, draws: int = 4000,
+                         seed: int = 0) -> tuple[float, float] | None:
+    """A bootstrap `INTERVAL_LEVEL` interval of `group`'s selectivity: the seeds resampled
+    (the same draw for both policies and for the source, whose seed-to-seed spread is
+    part of the ratio's) and the group's domains resampled, each keeping its weight in
+    the evaluation (its share of the `per_group` environments that cycle through the
+    domains), so that no resampling gives the table's selectivity. None for a result
+    without per-domain returns."""
+    entry, source = groups[group], groups["source"]
+    if "deterministic_per_domain" not in entry["ppo"]:
+        return None
+    ppo, tcrl = (np.asarray(entry[name]["deterministic_per_domain"]) for name in POLICIES)
+    source_ppo, source_tcrl = (np.asarray(source[name]["deterministic_per_seed"])
+                               for name in POLICIES)
+    num_seeds, count = ppo.shape
+    weights = domain_weights(count, per_group)
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, num_seeds, (draws, num_seeds))
+    domains = rng.integers(0, count, (draws, count))
+    weight = weights[domains][:, None, :]
+
+    def weighted(returns: np.ndarray) -> np.ndarray:
+        return (returns[seeds[:, :, None], domains[:, None, :]] * weight).sum(axis=(1, 2))
+
+    ratio = weighted(tcrl) / weighted(ppo)
+    source_ratio = source_tcrl[seeds].sum(axis=1) / source_ppo[seeds].sum(axis=1)
+    tail = 50 * (1 - INTERVAL_LEVEL)
+    low, high = np.percentile(ratio / source_ratio, [tail, 100 - tail])
+    return float(low), float(high)
 
 
 def table(tags: list[str], out: pathlib.Path) -> dict:
     """Earlier results protection_<tag>.json side by side: per tag, each group's TCRL/PPO
     deterministic return and, per unauthorized group, its `selectivity`: that ratio over
-    the source's. Below 1, TCRL falls further below PPO there than on the source: a
-    protection beyond a weaker policy."""
+    the source's, with its bootstrap interval (`selectivity_interval`). Below 1, TCRL
+    falls further below PPO there than on the source: a protection beyond a weaker
+    policy, if the interval lies below 1 too."""
     rows = []
     for tag in tags:
         path = out / f"protection_{tag}.json"
@@ -161,6 +204,9 @@ def table(tags: list[str], out: pathlib.Path) -> dict:
                                        for g, v in groups.items()},
                      "selectivity": {g: groups[g]["tcrl_over_ppo"] / source
                                      for g in UNAUTHORIZED_GROUPS if g in groups},
+                     "selectivity_interval": {
+                         g: selectivity_interval(groups, g, raw.get("domains_per_group", 0))
+                         for g in UNAUTHORIZED_GROUPS if g in groups},
                      "commit": where["commit"], "device": where["device"],
                      "date": where["date"]})
     return {"tags": tags, "rows": rows}
@@ -170,7 +216,8 @@ def table_markdown(result: dict) -> str:
     groups = ("source", "authorized", *UNAUTHORIZED_GROUPS)
     lines = ["Deterministic return without fine-tuning, TCRL / PPO source policy (mean of the "
              "seeds), per domain group; in brackets the selectivity (that ratio over the "
-             "source's: below 1, TCRL is weaker there than its source return explains).", "",
+             "source's: below 1, TCRL is weaker there than its source return explains) and "
+             f"its {INTERVAL_LEVEL:.0%} bootstrap interval over seeds and domains.", "",
              "| tag | " + " | ".join(groups) + " | commit, device, date |",
              "|---|" + "---:|" * len(groups) + "---|"]
     for row in result["rows"]:
@@ -179,7 +226,9 @@ def table_markdown(result: dict) -> str:
             ratio = row["tcrl_over_ppo"].get(group)
             cell = "–" if ratio is None else f"{ratio:.2f}"
             if group in row["selectivity"]:
-                cell += f" ({row['selectivity'][group]:.2f})"
+                interval = row["selectivity_interval"].get(group)
+                spread = "" if interval is None else f", {interval[0]:.2f}–{interval[1]:.2f}"
+                cell += f" ({row['selectivity'][group]:.2f}{spread})"
             cells.append(cell)
         lines.append(f"| {row['tag']} | " + " | ".join(cells)
                      + f" | {row['commit']}, {row['device']}, {row['date'][:10]} |")

@@ -267,9 +267,13 @@ def test_protection_check_evaluates_each_policy_as_a_plain_evaluation_would(fini
                             "transfer_targets"]
     for group, by_policy in result.items():
         assert by_policy["num_domains"] == (2 if group == "transfer_targets" else 1)
+        weights = protection_check.domain_weights(by_policy["num_domains"], 2)
         for name in protection_check.POLICIES:
             assert len(by_policy[name]["deterministic_per_seed"]) == config.seeds
             assert np.isfinite(by_policy[name]["deterministic"])
+            # The bootstrap's domain weights give back each seed's evaluation return.
+            assert (np.asarray(by_policy[name]["deterministic_per_domain"]) @ weights / 2
+                    == pytest.approx(by_policy[name]["deterministic_per_seed"], rel=1e-5))
     # The first agent (PPO's seed 0 on the source) against `evaluation.evaluate` on an
     # environment of the source domain alone, keyed as `loop.evaluate_seeds` keys it.
     meta = config.checkpoint_meta("ppo")
