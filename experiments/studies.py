@@ -482,6 +482,16 @@ STUDIES = {
             _per_group_no_bonus("beta_3_eta_1e-4_hidden_256_d_auth_whole_episodes",
                                 "tcrl.beta=3", "tcrl.eta=1e-4", "ppo.hidden=256,256",
                                 "authorized_dataset_steps=0"),
+            # That cost the source more than the unauthorized domains (0.53). At β = 3
+            # the TCRL stage trains on 8 unauthorized domains of the 13 its screening
+            # round accepted, and as they are the policies are no weaker than PPO's on
+            # any family beyond what the domain-and-seed bootstrap spreads (its 90 %
+            # intervals hold 1): twice the domains (16 x 2 envs, a second screening
+            # round), so that the reverse term sees more of the randomization ranges.
+            _per_group_no_bonus("beta_3_hidden_256_d_auth_whole_episodes_16_domains",
+                                "tcrl.beta=3", "ppo.hidden=256,256",
+                                "authorized_dataset_steps=0", "env.num_unauthorized_domains=16",
+                                "env.envs_per_domain=2"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
@@ -508,6 +518,8 @@ FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
                        "domains.friction_scale": "randomization",
                        "domains.damping_scale": "randomization",
                        "domains.size_delta": "randomization",
+                       "env.num_unauthorized_domains": "randomization",
+                       "env.envs_per_domain": "tcrl",
                        "transfer.": "transfer"}
 
 
