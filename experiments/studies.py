@@ -492,6 +492,15 @@ STUDIES = {
                                 "tcrl.beta=3", "ppo.hidden=256,256",
                                 "authorized_dataset_steps=0", "env.num_unauthorized_domains=16",
                                 "env.envs_per_domain=2"),
+            # Its source stage, run again on another machine, came out other than the
+            # ninth round's (3,291 / 3,390 / 995 against 3,247 / 3,655 / 2,498 as they are):
+            # the 8-domain β = 3 reading again on its stages, so that 8 and 16 domains
+            # are compared on the same source policies, π_auth and screening (its TCRL
+            # stage trains on the first 8 of the 16 domains).
+            _per_group_no_bonus("beta_3_hidden_256_d_auth_whole_episodes_first_8_of_16",
+                                "tcrl.beta=3", "ppo.hidden=256,256",
+                                "authorized_dataset_steps=0", "env.num_unauthorized_domains=8",
+                                "env.envs_per_domain=4"),
             # The reverse term bounded by the clip (PPO on the negated advantages).
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
@@ -523,13 +532,24 @@ FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
                        "transfer.": "transfer"}
 
 
+def _unauthorized_wanted(run: Run) -> int:
+    values = [o.partition("=")[2] for o in run.overrides
+              if _key(o) == "env.num_unauthorized_domains"]
+    return int(values[-1]) if values else config_lib.EnvConfig().num_unauthorized_domains
+
+
 def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
     """The stages `run` can take from `base`: those that neither read an override the two
     runs do not share, either's, nor read (through `STAGE_INPUTS`) a stage that does
-    (none for an override not listed, another robot, or the same run)."""
+    (none for an override not listed, another robot, or the same run). A run that wants
+    no more unauthorized domains than `base` takes its screening too: the rounds are
+    drawn alike, so its own would stop at or before `base`'s last one and accept the
+    same first domains, which are those its TCRL stage reads."""
     differ = set(run.overrides) ^ set(base.overrides)
     if not differ or run.env != base.env:
         return ()
+    if _unauthorized_wanted(run) <= _unauthorized_wanted(base):
+        differ = {o for o in differ if _key(o) != "env.num_unauthorized_domains"}
     changed = set()
     for override in differ:
         key = _key(override)

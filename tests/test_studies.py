@@ -24,7 +24,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 45
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46
 
 
 def test_halved_perturbation_halves_each_range():
@@ -101,6 +101,14 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
                    and not any(o.startswith(("domains.unauthorized=", "ppo."))
                                for o in run.overrides))
         assert studies.shared_stages(study.runs[1]) == ()  # not a halfcheetah variant
+    # Fewer unauthorized domains take a run's screening (its first accepted ones), more
+    # do not; another number of environments per domain reaches the TCRL stage.
+    sixteen = runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_3_hidden_256_"
+                   "d_auth_whole_episodes_16_domains"]
+    eight = runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_3_hidden_256_"
+                 "d_auth_whole_episodes_first_8_of_16"]
+    assert studies.shared_stages(eight, sixteen) == three
+    assert studies.shared_stages(sixteen, eight) == two
     # Another network width reaches the source stage: the whole pipeline runs again.
     assert studies.shared_stages(
         runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_1_hidden_256"],
