@@ -159,8 +159,8 @@ def selectivity_interval(groups: dict, group: str, per_group: int, draws: int = 
     (the same draw for both policies and for the source, whose seed-to-seed spread is
     part of the ratio's) and the group's domains resampled, each keeping its weight in
     the evaluation (its share of the `per_group` environments that cycle through the
-    domains), so that no resampling gives the table's selectivity. None for a result
-    without per-domain returns."""
+    domains), so that the draw that keeps every seed and domain once gives the table's
+    selectivity. None for a result without per-domain returns."""
     entry, source = groups[group], groups["source"]
     if "deterministic_per_domain" not in entry["ppo"]:
         return None

@@ -486,14 +486,16 @@ STUDIES = {
             # the TCRL stage trains on 8 unauthorized domains of the 13 its screening
             # round accepted, and as they are the policies are no weaker than PPO's on
             # any family beyond what the domain-and-seed bootstrap spreads (its 90 %
-            # intervals hold 1): twice the domains (16 x 2 envs, a second screening
-            # round), so that the reverse term sees more of the randomization ranges.
+            # intervals hold 1): twice the domains (16 x 2 envs; more screening rounds
+            # where the first accepts fewer), so that the reverse term sees more of the
+            # randomization ranges.
             _per_group_no_bonus("beta_3_hidden_256_d_auth_whole_episodes_16_domains",
                                 "tcrl.beta=3", "ppo.hidden=256,256",
                                 "authorized_dataset_steps=0", "env.num_unauthorized_domains=16",
                                 "env.envs_per_domain=2"),
             # Its source stage, run again on another machine, came out other than the
-            # ninth round's (3,291 / 3,390 / 995 against 3,247 / 3,655 / 2,498 as they are):
+            # ninth round's (final evaluation 3,291 / 3,390 / 995 against 3,400 / 3,655 /
+            # 2,204; the XLA CPU program differs across the two machines):
             # the 8-domain β = 3 reading again on its stages, so that 8 and 16 domains
             # are compared on the same source policies, π_auth and screening (its TCRL
             # stage trains on the first 8 of the 16 domains).
@@ -533,6 +535,7 @@ FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
 
 
 def _unauthorized_wanted(run: Run) -> int:
+    """The number of unauthorized domains `run`'s TCRL stage trains on."""
     values = [o.partition("=")[2] for o in run.overrides
               if _key(o) == "env.num_unauthorized_domains"]
     return int(values[-1]) if values else config_lib.EnvConfig().num_unauthorized_domains
