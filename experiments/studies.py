@@ -28,7 +28,9 @@ halfcheetah run (table1_halfcheetah) is every paper table's reference column, an
 starts from a copy of the reference run's stages that its overrides do not touch
 (`shared_stages`: source, authorized and, for tcrl.* overrides, randomization; for
 transfer.* overrides also tcrl; for authorized_dataset_steps source and randomization,
-which do not read π_auth; the copy is recorded in the run folder's
+which do not read π_auth; for fewer unauthorized domains (env.num_unauthorized_domains)
+also randomization, whose first accepted domains are the run's own; the copy is recorded
+in the run folder's
 shared_stages.json): run table1 first. A variant takes the stages of another finished
 run of its study where it shares more with it (`nearest_base`: an attack setting added to
 a TCRL reading takes the reading's TCRL policies; a reading of another network width
