@@ -146,11 +146,12 @@ INTERVAL_LEVEL = 0.9
 
 def domain_weights(count: int, per_group: int) -> np.ndarray:
     """How many of a group's `per_group` evaluation environments play each of its `count`
-    domains (they cycle through them, `evaluate_groups`)."""
+    domains (as `evaluate_groups` lays them out, `evaluation_indices`)."""
     if not 1 <= count <= per_group:
         raise ValueError(f"{count} domain(s) evaluated on {per_group} environment(s): each "
                          "domain needs at least one")
-    return np.bincount(np.arange(per_group) % count, minlength=count)
+    deterministic_half = evaluation_indices((0, count, per_group))[:per_group]
+    return np.bincount(deterministic_half, minlength=count)
 
 
 def selectivity_interval(groups: dict, group: str, per_group: int, draws: int = 4000,
