@@ -7,7 +7,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from tcrl_jax.envs import physics
+from tcrl_jax import config as config_lib
+from tcrl_jax.envs import domains as domains_lib
+from tcrl_jax.envs import physics, registry
 from tcrl_jax.envs.domains import Domain
 
 
@@ -52,6 +54,9 @@ def test_halfcheetah_total_mass_is_the_sources_and_thicker_limbs_weigh_more():
                   "dof_invweight0", "dof_M0"):
         np.testing.assert_allclose(getattr(source, field), getattr(reference, field),
                                    rtol=1e-9, atol=1e-12, err_msg=field)
+    for field in ("meaninertia", "meanmass"):  # the compiler's, after its mass scaling
+        np.testing.assert_allclose(getattr(source.stat, field), getattr(reference.stat, field),
+                                   rtol=1e-9, err_msg=field)
     torso_body = reference.body("torso").id
     np.testing.assert_allclose(np.delete(thick.body_mass, torso_body),
                                np.delete(reference.body_mass, torso_body), rtol=1e-9)
@@ -82,6 +87,34 @@ def test_scales_apply_to_compiled_fields_and_derived_constants():
     for body in range(len(mass) - 1, 0, -1):
         subtree[source.body_parentid[body]] += subtree[body]
     np.testing.assert_allclose(np.asarray(model.body_subtreemass), subtree, rtol=1e-5)
+
+
+def test_mass_and_inertia_scales_match_mujoco_compiling_a_denser_geom():
+    """Doubling a body's mass and inertia is doubling its geom's density in the XML: MuJoCo's
+    compile of that XML is the reference for the derived constants and the statistics."""
+    root = ElementTree.fromstring(physics._source_xml("hopper"))
+    next(g for g in root.iter("geom") if g.get("name") == "torso_geom").set("density", "2000")
+    reference = mujoco.MjModel.from_xml_string(ElementTree.tostring(root, encoding="unicode"))
+    model = physics.compile_domain(Domain.parse("hopper", "mass.torso=2,inertia.torso=2"))
+    for field in ("body_mass", "body_inertia", "body_subtreemass", "body_invweight0",
+                  "dof_invweight0", "dof_M0"):
+        np.testing.assert_allclose(getattr(model, field), getattr(reference, field),
+                                   rtol=1e-9, atol=1e-12, err_msg=field)
+    for field in ("meaninertia", "meanmass"):
+        np.testing.assert_allclose(getattr(model.stat, field), getattr(reference.stat, field),
+                                   rtol=1e-9, err_msg=field)
+    assert model.stat.meanmass > physics.compile_domain(Domain("hopper")).stat.meanmass
+
+
+@pytest.mark.parametrize("robot", sorted(registry.ROBOTS))
+def test_every_robots_default_authorized_domain_and_scaled_domains_batch(robot):
+    """halfcheetah's authorized fine-tune once failed here, after its source stage: the
+    statistics of its settotalmass-scaled model differed from the environment's."""
+    authorized = config_lib.parse_overrides([f"env={robot}"]).authorized_domain()
+    heavier_torso = Domain(robot, mass={domains_lib.model_names(robot).bodies[1]: 1.3})
+    batch = physics.build_batch([Domain(robot), authorized, heavier_torso])
+    assert batch.num_domains == 3
+    assert ".body_mass" in batch.leaves and ".stat.meaninertia" in batch.leaves
 
 
 def test_only_differing_leaves_are_batched():

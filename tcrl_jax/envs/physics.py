@@ -74,6 +74,12 @@ def compile_domain(domain: Domain) -> mujoco.MjModel:
     model.geom_friction[:, 0] *= params.friction
     model.dof_damping[:] *= params.damping
     mujoco.mj_setConst(model, mujoco.MjData(model))
+    # mj_setConst leaves the compiler's statistics at the unscaled masses, where MuJoCo's
+    # compiler takes them after its scaling (settotalmass): they follow the domain's masses
+    # as a compile would, so halfcheetah's source equals its environment's model. (MJX's
+    # physics reads neither: its solver scales by the trace of the current mass matrix.)
+    model.stat.meaninertia = model.dof_M0.mean()
+    model.stat.meanmass = model.body_mass[1:].mean()
     return model
 
 
