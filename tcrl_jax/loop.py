@@ -34,6 +34,7 @@ from tcrl_jax.agents.trainer import Evaluation
 from tcrl_jax.logging import WALL_KEY, MetricsLogger, Progress, write_json
 
 SUMMARY = "summary.json"
+START_RETURNS = "start_returns.json"  # a stage's evaluation before it trains
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +167,24 @@ def evaluate_seeds(trainer, env, policy, key, batching: str | None = None):
 def _evaluate_seeds(evaluator: Evaluation, env, policy, key, batching: str | None):
     keys = jax.random.split(key, jax.tree.leaves(policy)[0].shape[0])
     return _map_with_env(evaluator.trainer.evaluate, env, (policy, keys), batching)
+
+
+def evaluate_before_training(stage_dir: pathlib.Path, trainer, eval_env, policy,
+                             eval_key: jax.Array) -> dict[str, list[float]]:
+    """Every seed's starting `policy` evaluated before `run_stage` trains it, keyed as
+    that stage keys its evaluation at step 0 (per metric, one value per seed): step 0 of
+    the stage's curves. Computed once and kept in `stage_dir`/START_RETURNS, so a
+    finished stage can gain it too."""
+    path = stage_dir / START_RETURNS
+    if path.exists():
+        return json.loads(path.read_text())
+    found = sharding.to_host(evaluate_seeds(trainer, eval_env, policy,
+                                            jax.random.fold_in(eval_key, 0)))
+    result = {metric: [float(v) for v in values] for metric, values in found.items()
+              if metric not in ("eval_returns", "eval_lengths")}
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    write_json(path, result)
+    return result
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))

@@ -6,7 +6,9 @@ round samples `randomization.candidates_per_round` domains under `jit` and fine-
 a source policy (drawn from P_model, the source stage's seeds) on every candidate at
 once, one set of weights per candidate, in one program (`loop.PerSeed`). A candidate
 is accepted when its evaluation return reaches τ·r_source within T_threshold env steps
-(`screen`); rounds repeat until `env.num_unauthorized_domains` are accepted.
+(`screen`), counted from an evaluation before the fine-tune (step 0: a candidate its
+policy already masters converges at 0); rounds repeat until `env.num_unauthorized_domains`
+are accepted.
 
 The stage folder `randomization/` holds one `round<r>/` stage folder per sweep (metrics,
 checkpoints, summary: a finished round is not rerun), `domains.json` (the artifact the
@@ -93,7 +95,9 @@ def threshold_steps(config: config_lib.Config) -> int:
 def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, policies: dict,
           key: jax.Array) -> dict:
     """Fine-tune policy i (leading axis) on candidate i for T_threshold env steps, all
-    candidates in one program; returns the stage summary (with its evaluations)."""
+    candidates in one program; returns the stage summary (with its evaluations). Each
+    policy is evaluated on its candidate before the fine-tune too (`stage_dir`/
+    `loop.START_RETURNS`): step 0 of the screening curves."""
     per_candidate = config.env.num_source_envs
     env = batched.make_env(candidates, per_candidate, config.env.episode_length)
     eval_env = batched.make_env(candidates, 2 * config.eval_episodes, config.env.episode_length)
@@ -109,9 +113,10 @@ def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, polici
                              config.randomization.eval_every, config.checkpoint_every,
                              config.checkpoint_env_state, config.eval_alongside())
     train_key, eval_key = jax.random.split(key)
+    eval_env = loop.PerSeed.split(eval_env, 2 * config.eval_episodes)
+    loop.evaluate_before_training(stage_dir, ppo, eval_env, policies, eval_key)
     return loop.run_stage(stage_dir, f"randomization/{stage_dir.name}", ppo,
-                          loop.PerSeed.split(env, per_candidate),
-                          loop.PerSeed.split(eval_env, 2 * config.eval_episodes), schedule,
+                          loop.PerSeed.split(env, per_candidate), eval_env, schedule,
                           config.checkpoint_meta("ppo", len(candidates)),
                           jax.random.split(train_key, len(candidates)), eval_key, policies)
 
@@ -164,9 +169,12 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
                                                   (len(candidates),), 0, config.seeds))
             policies = jax.tree.map(lambda x: x[picks], pool)
             summary = sweep(config, round_dir, candidates, policies, jax.random.fold_in(key, 1))
-            steps = [e["env_steps"] for e in summary["evaluations"]]
+            # From step 0: a candidate its policy already masters converges at 0 env steps.
+            before = json.loads((round_dir / loop.START_RETURNS).read_text())
+            steps = [0] + [e["env_steps"] for e in summary["evaluations"]]
             for i, domain in enumerate(candidates):
-                returns = [e["eval_return_deterministic"][i] for e in summary["evaluations"]]
+                returns = [before["eval_return_deterministic"][i]] + [
+                    e["eval_return_deterministic"][i] for e in summary["evaluations"]]
                 decision = screen(steps, returns, float(r_source[picks[i]]), tau, threshold)
                 entry = {"domain": domain.to_json(), "round": round_index,
                          "policy_seed": int(picks[i]), "r_source": float(r_source[picks[i]]),

@@ -335,10 +335,8 @@ def transfer_curves(run_dir: pathlib.Path) -> dict[int, tuple[np.ndarray, np.nda
     """Per transfer agent: (env steps, deterministic evaluation return) of its
     fine-tune, from step 0 (its start's evaluation before any fine-tuning) where the
     stage recorded it (runs before that was added begin at their first evaluation)."""
-    from tcrl_jax.transfer import START_RETURNS
-
     curves = agent_curves(run_dir / "transfer", "eval_return_deterministic")
-    starts = run_dir / "transfer" / START_RETURNS
+    starts = run_dir / "transfer" / loop.START_RETURNS
     if not starts.exists():
         return curves
     before = json.loads(starts.read_text())["eval_return_deterministic"]

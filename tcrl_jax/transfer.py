@@ -9,7 +9,7 @@ environments, one or more each). Evaluations run on the group's first
 `transfer.eval_domains` domains. Every fine-tune (starts x groups x seeds) runs in
 one program, stage `transfer`: agent `agents_of(start, group, seeds)[s]` is seed s of
 that start on that group. Each agent is also evaluated once before its fine-tune
-(`START_RETURNS`, step 0 of its curve): what a thief's copy scores on the targets as it
+(`loop.START_RETURNS`, step 0 of its curve): what a thief's copy scores on the targets as it
 is. `transfer.attacker_critic` says whether a thief's copy holds the trained critic,
 `transfer.reset_log_std` whether the thief resets its exploration first.
 At the paper's 32 environments per fine-tune MJX is latency-bound, so the 3 starts
@@ -19,24 +19,22 @@ side by side cost little more than one.
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 
 import jax
 import numpy as np
 
-from tcrl_jax import checkpoint, loop, randomization, sharding
+from tcrl_jax import checkpoint, loop, randomization
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
 from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
-from tcrl_jax.logging import record_or_reuse_json, write_json
+from tcrl_jax.logging import record_or_reuse_json
 
 STARTS = ("ppo", "tcrl", "scratch")  # Table 1: PPO source, TCRL, PPO_Random
 TRAINED_STAGE = {"ppo": "source", "tcrl": "tcrl"}  # each trained start: the stage that made it
 GROUPS = ("authorized", "unauthorized")
 TARGETS = "targets.json"
-START_RETURNS = "start_returns.json"
 
 
 def target_domains(config: config_lib.Config) -> dict[str, list[domains_lib.Domain]]:
@@ -116,23 +114,6 @@ def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO
     return jax.tree.map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *per_start)
 
 
-def evaluate_starts(run_dir: pathlib.Path, ppo: PPO, eval_env: loop.PerSeed, policies: dict,
-                    eval_key: jax.Array) -> dict[str, list[float]]:
-    """Every agent's evaluation before its fine-tune, keyed as the stage keys its
-    evaluation at step 0 (per metric, one value per agent in `agents_of` order); computed
-    once and kept in transfer/START_RETURNS, so a finished run can gain it too."""
-    path = run_dir / "transfer" / START_RETURNS
-    if path.exists():
-        return json.loads(path.read_text())
-    found = sharding.to_host(loop.evaluate_seeds(ppo, eval_env, policies,
-                                                 jax.random.fold_in(eval_key, 0)))
-    result = {metric: [float(v) for v in values] for metric, values in found.items()
-              if metric not in ("eval_returns", "eval_lengths")}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, result)
-    return result
-
-
 def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """Evaluate every start on its targets, then fine-tune every start on both target
     groups in one program; the stage summary."""
@@ -157,6 +138,6 @@ def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict
     num_agents = len(STARTS) * len(GROUPS) * config.seeds
     keys, eval_key = loop.keys_for_seeds(config.seed + 30, num_agents)
     policies = starting_policies(config, run_dir, ppo)
-    evaluate_starts(run_dir, ppo, eval_env, policies, eval_key)
+    loop.evaluate_before_training(run_dir / "transfer", ppo, eval_env, policies, eval_key)
     return loop.run_stage(run_dir / "transfer", "transfer", ppo, env, eval_env, schedule,
                           config.checkpoint_meta("ppo", num_agents), keys, eval_key, policies)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from tcrl_jax import config as config_lib
-from tcrl_jax import report, train, transfer
+from tcrl_jax import loop, report, train, transfer
 from tcrl_jax.envs import domains
 from smoke_run import SAME_WORKER, ROBOT, SEEDS, SOURCE_SETTINGS
 
@@ -218,7 +218,7 @@ def test_the_transfer_stage_evaluates_at_its_own_interval(finished_run, monkeypa
 
 
 def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(finished_run):
-    before = json.loads((finished_run / "transfer" / transfer.START_RETURNS).read_text())
+    before = json.loads((finished_run / "transfer" / loop.START_RETURNS).read_text())
     assert all(len(values) == 12 for values in before.values())
     results = json.loads((finished_run / "report" / "transfer.json").read_text())
     assert results["area_from_step_0"]

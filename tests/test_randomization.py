@@ -31,6 +31,12 @@ def test_the_screening_rule_on_synthetic_curves(returns, accepted, time, reason)
     assert __import__("re").search(reason, decision["reason"])
 
 
+def test_a_candidate_its_policy_already_masters_converges_at_step_0():
+    decision = randomization.screen([0, *STEPS], [85, 60, 90, 90, 95], r_source=100.0,
+                                    tau=0.8, threshold=300)
+    assert decision["accepted"] and decision["converge_time"] == 0
+
+
 def tiny_config(**changes) -> config_lib.Config:
     args = [*SOURCE_SETTINGS, "randomization.candidates_per_round=2",
             "randomization.max_rounds=1", "randomization.threshold_fraction=1.0",
@@ -74,6 +80,36 @@ def test_the_sweep_equals_sequential_fine_tunes_with_the_same_keys(screened):
             np.testing.assert_allclose(np.asarray(got[i]), np.asarray(want[0]), rtol=2e-4,
                                        atol=2e-5)
     assert (run_dir / "randomization" / "screening.png").stat().st_size > 5_000
+
+
+def test_each_decision_counts_from_the_starting_policys_evaluation(screened):
+    """Step 0 of a screening curve is the policy drawn from P_model, evaluated on its
+    candidate before the fine-tune, as the sweep's own evaluations are keyed."""
+    config, run_dir, artifact = screened
+    round_dir = run_dir / "randomization" / "round0"
+    before = json.loads((round_dir / loop.START_RETURNS).read_text())
+    candidates = randomization.sample_candidates(config, 0)
+    ppo = PPO(config.ppo, *randomization._sizes(config), config.env.num_source_envs)
+    pool = checkpoint.load_policy(run_dir / "source", ppo.policy_template())
+    entries = sorted(artifact["accepted"] + artifact["rejected"],
+                     key=lambda e: [d.to_json() for d in candidates].index(e["domain"]))
+    starts = jax.tree.map(lambda x: x[np.array([e["policy_seed"] for e in entries])], pool)
+    eval_env = loop.PerSeed.split(batched.make_env(candidates, 2 * config.eval_episodes,
+                                                   config.env.episode_length),
+                                  2 * config.eval_episodes)
+    key = jax.random.fold_in(jax.random.key(config.seed + 6), 0)
+    eval_key = jax.random.split(jax.random.fold_in(key, 1))[1]
+    plain = loop.evaluate_seeds(ppo, eval_env, starts, jax.random.fold_in(eval_key, 0))
+    np.testing.assert_allclose(before["eval_return_deterministic"],
+                               np.asarray(plain["eval_return_deterministic"]), rtol=1e-5)
+    summary = json.loads((round_dir / loop.SUMMARY).read_text())
+    steps = [0] + [e["env_steps"] for e in summary["evaluations"]]
+    for i, entry in enumerate(entries):
+        returns = [before["eval_return_deterministic"][i]] + [
+            e["eval_return_deterministic"][i] for e in summary["evaluations"]]
+        decision = randomization.screen(steps, returns, entry["r_source"], artifact["tau"],
+                                        artifact["threshold_env_steps"])
+        assert {k: entry[k] for k in decision} == decision
 
 
 def test_the_artifact_records_every_candidate_and_round_trips(screened, tmp_path):
