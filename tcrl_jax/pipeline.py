@@ -27,7 +27,7 @@ import numpy as np
 from tcrl_jax import checkpoint, loop, randomization, sharding
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO, PPOConfig
-from tcrl_jax.envs import batched
+from tcrl_jax.envs import batched, physics
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.tcrl.trainer import TCRL, authorized_data, draw_authorized_states
 from tcrl_jax.logging import duration, read_npz, write_json, write_npz
@@ -399,6 +399,31 @@ def _check_tcrl(config: config_lib.Config, run_dir: pathlib.Path) -> None:
 # What a finished stage left that later stages read, and how to check it.
 FINISHED_OUTPUTS = {"source": _check_source, "authorized": _check_authorized,
                     "randomization": _check_randomization, "tcrl": _check_tcrl}
+
+
+def check_domains_build(config: config_lib.Config, selected: Sequence[str]) -> None:
+    """Before the run folder is touched: each kind of domain the `selected` stages build
+    environments of (the authorized domain; the randomization ranges' upper corner, as
+    far as a screening candidate or transfer target can go; the listed unauthorized
+    domains), batched with the source host-side, so that one the physics refuses stops
+    the run now with a ConfigError, not after the stages before it have trained."""
+    if config.env.name == config_lib.MAZE:
+        return
+    source = config.source_domain()
+    kinds = {}
+    if {"authorized", "transfer"} & set(selected):
+        kinds["the authorized domain"] = [config.authorized_domain()]
+    if {"randomization", "transfer"} & set(selected):
+        kinds["the randomization ranges' upper corner"] = [
+            config.domains.randomization().upper_corner(source)]
+    if "tcrl" in selected and config.unauthorized_domains():
+        kinds["domains.unauthorized"] = config.unauthorized_domains()
+    for what, found in kinds.items():
+        try:
+            physics.build_batch([source, *found])
+        except ValueError as error:
+            raise config_lib.ConfigError(f"{what} cannot be built into environments "
+                                         f"({found}): {error}") from None
 
 
 def check_resumed_inputs(config: config_lib.Config, run_dir: pathlib.Path,

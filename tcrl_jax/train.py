@@ -93,6 +93,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if config.resume:
             pipeline.check_resumed_inputs(config, pathlib.Path(config.resume), every_stage,
                                           [name for name, _ in stages])
+        pipeline.check_domains_build(config, [name for name, _ in stages])
     except config_lib.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -90,3 +90,16 @@ def test_sampling_only_the_chosen_kinds_and_one_scale_per_joint():
 def test_bad_randomization_is_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         domains.Randomization(**kwargs).validate(Domain("hopper"))
+
+
+def test_the_upper_corner_scales_every_randomized_parameter_to_its_range_end():
+    source = Domain("hopper")
+    ranges = domains.Randomization(kinds=("mass", "damping", "size"), mass_scale=1.4, damping_scale=1.2,
+                           size_delta=0.01)
+    corner = domains.to_params(ranges.upper_corner(source))
+    base = domains.to_params(source)
+    np.testing.assert_allclose(corner.mass, base.mass * [1, 1.4, 1.4, 1.4, 1.4])
+    np.testing.assert_allclose(corner.damping, base.damping * 1.2)
+    np.testing.assert_allclose(corner.size, base.size + 0.01)
+    np.testing.assert_allclose(corner.inertia, base.inertia)  # not randomized
+    np.testing.assert_allclose(corner.friction, base.friction)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from tcrl_jax import config as config_lib
-from tcrl_jax import loop, report, train, transfer
+from tcrl_jax import loop, pipeline, report, train, transfer
 from tcrl_jax.envs import domains
 from smoke_run import SAME_WORKER, ROBOT, SEEDS, SOURCE_SETTINGS
 
@@ -422,6 +422,30 @@ def test_a_foreign_or_damaged_input_is_refused_before_the_run_folder_is_touched(
     assert train.main([f"resume={copy}", "stage=tcrl"]) == 2
     assert re.search(message, capsys.readouterr().err)
     assert {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()} == before
+
+
+def test_a_domain_the_physics_refuses_stops_the_run_before_its_folder_exists(
+        tmp_path, capsys, monkeypatch):
+    """halfcheetah's authorized domain once failed to build only after its source stage
+    had trained; every kind of domain a run will build is now built first."""
+    from tcrl_jax.envs import physics
+
+    build = physics.build_batch
+
+    def refusing_thick_limbs(found):
+        if any(d.size for d in found):
+            raise ValueError("a stand-in refusal of changed radii")
+        return build(found)
+
+    monkeypatch.setattr(physics, "build_batch", refusing_thick_limbs)
+    args = [*SOURCE_SETTINGS, f"run_root={tmp_path}"]
+    assert train.main(args) == 2
+    error = capsys.readouterr().err
+    assert "the authorized domain cannot be built into environments" in error
+    assert "a stand-in refusal of changed radii" in error and not list(tmp_path.iterdir())
+    # A run without the authorized stage (algo=ppo: the source alone) does not build it.
+    ppo_only = config_lib.parse_overrides([*SOURCE_SETTINGS, "algo=ppo"])
+    pipeline.check_domains_build(ppo_only, [name for name, _ in pipeline.stages_of(ppo_only)])
 
 
 def test_table1_ratios_by_hand():

@@ -215,6 +215,21 @@ class Randomization:
                         f"size_delta={self.size_delta} makes {name} (radius {radius:g}) "
                         f"non-positive; allowed: size_delta < {min(radii):g}")
 
+    def upper_corner(self, source: Domain) -> Domain:
+        """The domain at the ranges' upper corner: every randomized scale at c, every
+        randomized radius at r + δ (the heaviest, thickest domain a draw can come near)."""
+        params = to_params(source)
+        scale = {kind: getattr(self, f"{kind}_scale") if kind in self.kinds else 1.0
+                 for kind in SCALE_KINDS}
+        not_world = np.arange(len(params.mass)) > 0  # the world body is left alone
+        corner = DomainParams(
+            mass=params.mass * np.where(not_world, scale["mass"], 1.0),
+            inertia=params.inertia * np.where(not_world, scale["inertia"], 1.0),
+            friction=params.friction * scale["friction"],
+            damping=params.damping * scale["damping"],
+            size=params.size + (self.size_delta if "size" in self.kinds else 0.0))
+        return from_params(source.robot, corner)
+
 
 def sample(key: jax.Array, robot: str, source: DomainParams, randomization: Randomization,
            num: int) -> DomainParams:
