@@ -93,11 +93,11 @@ def threshold_steps(config: config_lib.Config) -> int:
 
 
 def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, policies: dict,
-          key: jax.Array) -> dict:
+          key: jax.Array) -> tuple[dict, dict]:
     """Fine-tune policy i (leading axis) on candidate i for T_threshold env steps, all
-    candidates in one program; returns the stage summary (with its evaluations). Each
-    policy is evaluated on its candidate before the fine-tune too (`stage_dir`/
-    `loop.START_RETURNS`): step 0 of the screening curves."""
+    candidates in one program. Returns each policy's evaluation on its candidate before
+    the fine-tune (step 0 of the screening curves, kept in `stage_dir`/
+    `loop.START_RETURNS`) and the stage summary (with its evaluations)."""
     per_candidate = config.env.num_source_envs
     env = batched.make_env(candidates, per_candidate, config.env.episode_length)
     eval_env = batched.make_env(candidates, 2 * config.eval_episodes, config.env.episode_length)
@@ -114,8 +114,8 @@ def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, polici
                              config.checkpoint_env_state, config.eval_alongside())
     train_key, eval_key = jax.random.split(key)
     eval_env = loop.PerSeed.split(eval_env, 2 * config.eval_episodes)
-    loop.evaluate_before_training(stage_dir, ppo, eval_env, policies, eval_key)
-    return loop.run_stage(stage_dir, f"randomization/{stage_dir.name}", ppo,
+    before = loop.evaluate_before_training(stage_dir, ppo, eval_env, policies, eval_key)
+    return before, loop.run_stage(stage_dir, f"randomization/{stage_dir.name}", ppo,
                           loop.PerSeed.split(env, per_candidate), eval_env, schedule,
                           config.checkpoint_meta("ppo", len(candidates)),
                           jax.random.split(train_key, len(candidates)), eval_key, policies)
@@ -168,9 +168,9 @@ def run_randomization_stage(config: config_lib.Config, run_dir: pathlib.Path) ->
             picks = np.asarray(jax.random.randint(jax.random.fold_in(key, 0),
                                                   (len(candidates),), 0, config.seeds))
             policies = jax.tree.map(lambda x: x[picks], pool)
-            summary = sweep(config, round_dir, candidates, policies, jax.random.fold_in(key, 1))
+            before, summary = sweep(config, round_dir, candidates, policies,
+                                    jax.random.fold_in(key, 1))
             # From step 0: a candidate its policy already masters converges at 0 env steps.
-            before = json.loads((round_dir / loop.START_RETURNS).read_text())
             steps = [0] + [e["env_steps"] for e in summary["evaluations"]]
             for i, domain in enumerate(candidates):
                 returns = [before["eval_return_deterministic"][i]] + [
