@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import pathlib
 import sys
@@ -536,11 +537,12 @@ FIRST_STAGE_READING = {"tcrl.": "tcrl", "randomization.": "randomization",
                        "transfer.": "transfer"}
 
 
-def _unauthorized_wanted(run: Run) -> int:
-    """The number of unauthorized domains `run`'s TCRL stage trains on."""
-    values = [o.partition("=")[2] for o in run.overrides
-              if _key(o) == "env.num_unauthorized_domains"]
-    return int(values[-1]) if values else config_lib.EnvConfig().num_unauthorized_domains
+@functools.lru_cache(maxsize=None)
+def _unauthorized_wanted(env: str, overrides: tuple[str, ...]) -> int:
+    """The number of unauthorized domains a run's TCRL stage trains on (its resolved
+    configuration's, presets included)."""
+    config = config_lib.parse_overrides([f"env={env}", *overrides])
+    return config.env.num_unauthorized_domains
 
 
 def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
@@ -553,7 +555,8 @@ def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
     differ = set(run.overrides) ^ set(base.overrides)
     if not differ or run.env != base.env:
         return ()
-    if _unauthorized_wanted(run) <= _unauthorized_wanted(base):
+    if _unauthorized_wanted(run.env, run.overrides) <= _unauthorized_wanted(base.env,
+                                                                             base.overrides):
         differ = {o for o in differ if _key(o) != "env.num_unauthorized_domains"}
     changed = set()
     for override in differ:

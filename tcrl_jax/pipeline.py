@@ -416,8 +416,9 @@ def check_domains_build(config: config_lib.Config, selected: Sequence[str]) -> N
     if {"randomization", "transfer"} & set(selected):
         kinds["the randomization ranges' upper corner"] = [
             config.domains.randomization().upper_corner(source)]
-    if "tcrl" in selected and config.unauthorized_domains():
-        kinds["domains.unauthorized"] = config.unauthorized_domains()
+    listed = config.unauthorized_domains()
+    if "tcrl" in selected and listed:
+        kinds["domains.unauthorized"] = listed
     for what, found in kinds.items():
         try:
             physics.build_batch([source, *found])
