@@ -6,8 +6,11 @@ with two items: `state` (every leaf of the training state: parameters, optimizer
 state, normalizer statistics, environment state, step counters, PRNG key) and
 `policy` (the state's `policy()`: PPO's actor and critic parameters with the
 observation statistics, DQN's Q-network parameters; enough to evaluate or fine-tune
-without the environment). Orbax writes a step to a temporary
-folder and renames it when complete, so a kill mid-save leaves the previous step.
+without the environment). A step saved before its rows were logged (their evaluations
+still in flight) also holds `unlogged`, those rows, and `unlogged_policies`, the
+policies their evaluations evaluate, which a resume runs again. Orbax writes a step to
+a temporary folder and renames it when complete, so a kill mid-save leaves the
+previous step.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from tcrl_jax.logging import write_json
 from tcrl_jax.sharding import is_primary
 
 META = "meta.json"
+UNLOGGED = "unlogged"  # the orbax items of the rows a step was saved before logging
+UNLOGGED_POLICIES = "unlogged_policies"
 
 
 class CheckpointError(ValueError):
@@ -130,15 +135,21 @@ class Checkpoints:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
-    def save(self, step: int, state) -> None:
-        """Save `state` and its `policy()` at `step`, blocking until written."""
+    def save(self, step: int, state, unlogged: dict | None = None,
+             unlogged_policies=None) -> None:
+        """Save `state` and its `policy()` at `step`, blocking until written; with the
+        JSON `unlogged` and the pytree `unlogged_policies` when given."""
         if self._recorded is None:
             self._recorded = {"state": _shapes(state), "policy": _shapes(state.policy())}
             write_json(self.directory / META, {**dataclasses.asdict(self.meta),
                                                "shapes": self._recorded})
-        self._manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(_to_storable(state)),
-            policy=ocp.args.StandardSave(_to_storable(state.policy()))))
+        items = {"state": ocp.args.StandardSave(_to_storable(state)),
+                 "policy": ocp.args.StandardSave(_to_storable(state.policy()))}
+        if unlogged is not None:
+            items[UNLOGGED] = ocp.args.JsonSave(unlogged)
+        if unlogged_policies is not None:
+            items[UNLOGGED_POLICIES] = ocp.args.StandardSave(_to_storable(unlogged_policies))
+        self._manager.save(step, args=ocp.args.Composite(**items))
         self._manager.wait_until_finished()
 
     def restore(self, template, step: int | None = None):
@@ -150,6 +161,19 @@ class Checkpoints:
         stored = self._manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(_storable_target(template))))["state"]
         return _from_storable(stored, template)
+
+    def restore_unlogged(self, step: int) -> dict | None:
+        """The `unlogged` JSON that `save` kept beside `step`; None if it kept none."""
+        if not (self.directory / str(step) / UNLOGGED).exists():
+            return None
+        return self._manager.restore(step, args=ocp.args.Composite(
+            **{UNLOGGED: ocp.args.JsonRestore()}))[UNLOGGED]
+
+    def restore_unlogged_policies(self, step: int, template):
+        """The `unlogged_policies` that `save` kept beside `step`, in `template`'s structure."""
+        stored = self._manager.restore(step, args=ocp.args.Composite(
+            **{UNLOGGED_POLICIES: ocp.args.StandardRestore(_storable_target(template))}))
+        return _from_storable(stored[UNLOGGED_POLICIES], template)
 
     def close(self) -> None:
         self._manager.close()

@@ -219,7 +219,8 @@ class Config:
     # How evaluations run. alongside: their environments join the training rollout's
     # physics batch (almost free on an accelerator, where a step of thousands of MJX
     # environments costs what one of dozens does; the results, the same, come once
-    # their episodes end, and a checkpoint waits for them). separate: each on its own
+    # their episodes end; a checkpoint keeps the rows waiting for them and a resume
+    # evaluates those again). separate: each on its own
     # after the call that reaches its step (on a CPU every environment costs its
     # share). auto: alongside on one accelerator; separate on a CPU, on several
     # devices (which split the training environments) and for env=maze.

@@ -6,8 +6,9 @@ environments split over every device of the job (`sharding.py`). Each call
 runs `collects_per_call` iterations in one `lax.scan`, then the host writes one
 metrics row per seed, evaluates when due, and checkpoints when due. Evaluations
 alongside training (`EvaluationsAlongside`) come in calls after their step: a row
-waits for its evaluation, and a due checkpoint (the state of its step) for the rows
-up to its step, so that a resume finds every row before its checkpoint. A stage folder
+waits for its evaluation. A due checkpoint waits for nothing: it keeps the rows not
+logged yet with the policies their evaluations evaluate, which a resume evaluates
+again (on their own, with the same keys) and logs before it trains. A stage folder
 with a `summary.json` is finished; one with checkpoints resumes from the latest,
 dropping metrics rows logged after it, so a resumed run writes what an
 uninterrupted one would. A stop asked for by a signal (`stopping.py`) ends the stage
@@ -22,7 +23,7 @@ import json
 import math
 import pathlib
 import time
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -387,23 +388,30 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     eval_keys = evaluation.group_keys(list(eval_groups)) if eval_groups else evaluation.EVAL_KEYS
     previous = logger.previous_rows()
     evals = _evaluations(previous, eval_keys)
+    # Rows not logged yet, in order (step, rows, evaluated): an evaluation alongside
+    # training comes in calls after the chunk that reached its step. A checkpoint keeps
+    # them with the policies their evaluations evaluate (`evaluating`), so that neither
+    # a checkpoint nor a stop waits for an evaluation.
+    waiting: list[tuple[int, list[dict], bool]] = []
+    results: dict[int, dict] = {}
+    evaluating: dict[int, Any] = {}
+    if resumed_at is not None:
+        waiting, results = _unlogged_rows(
+            ckpts, resumed_at, jax.eval_shape(lambda t: t.policy(), template),
+            int(previous[-1]["env_steps"]) if previous else -1,
+            lambda p, step: sharding.to_host(evaluate_seeds(
+                trainer, eval_env, p, jax.random.fold_in(eval_key, step))))
     # wall_s counts this stage's training time over every process that ran it (a resume
     # continues from the last kept row), so that speed reads off metrics.csv.
     wall_before = 0.0
-    if previous:
-        last_return[:] = [r["episode_return"] for r in previous[-num_seeds:]]
-        wall_before = float(previous[-1].get(WALL_KEY, 0.0))
+    if latest := (waiting[-1][1] if waiting else previous[-num_seeds:]):
+        last_return[:] = [r["episode_return"] for r in latest]
+        wall_before = float(latest[-1].get(WALL_KEY, 0.0))
     if schedule.eval_alongside:
         evaluator = EvaluationsAlongside(trainer, eval_env, state.policy(), evaluation_slots(
             schedule, envs_per_agent(env), env_episode_length(eval_env)))
     else:
         evaluator = SeparateEvaluations(trainer, eval_env)
-    results: dict[int, dict] = {}
-    waiting: list[tuple[int, list[dict], bool]] = []  # rows not logged yet, in order
-    # Checkpoints due, (step, state), each written once every row up to its step is
-    # logged (alongside, its evaluation may still be in flight): the oldest, which
-    # is written first, and the newest, which replaces those in between.
-    due: list[tuple[int, Any]] = []
 
     def log_ready() -> None:
         """Log the waiting rows up to the first whose evaluation is still in progress."""
@@ -422,6 +430,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     started = time.perf_counter()
     collects = int(sharding.to_host(state.collects).reshape(-1)[0])
     try:
+        log_ready()  # what a resume evaluated again
         while collects < schedule.total_collects:
             before = collects * schedule.steps_per_collect
             chunk = min(schedule.collects_per_call, schedule.total_collects - collects)
@@ -438,18 +447,17 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             evaluated = last or Schedule._crossed(schedule.eval_every, before, step)
             if evaluated:
                 evaluator.start(state, jax.random.fold_in(eval_key, step), step)
-            if last or signum:  # every row up to `step` logged before it ends
+                evaluating[step] = state.policy()
+            if last:  # every row logged before the stage ends
                 evaluator.flush()
             waiting.append((step, rows, evaluated))
             results.update(evaluator.completed())
             log_ready()
+            evaluating = {s: p for s, p in evaluating.items()
+                          if any(s == w[0] for w in waiting)}
             if last or signum or Schedule._crossed(schedule.checkpoint_every, before, step):
-                due = due[:1] + [(step, state)]
-            ready = [d for d in due if not waiting or d[0] < waiting[0][0]]
-            if ready:
-                ckpt_step, ckpt_state = ready[-1]
-                ckpts.save(ckpt_step, ckpt_state.replace(**not_saved))
-                due = [d for d in due if d[0] > ckpt_step]
+                ckpts.save(step, state.replace(**not_saved),
+                           *_unlogged_record(waiting, evaluating))
             if signum:  # its checkpoint is written: the stop loses nothing
                 raise stopping.Stopped(name, step, signum)
     finally:
@@ -464,6 +472,39 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     summary[WALL_KEY] = round(wall_before + this_process, 3)
     write_json(summary_path, summary)
     return summary
+
+
+def _unlogged_record(waiting: list[tuple[int, list[dict], bool]],
+                     evaluating: dict[int, Any]) -> tuple[dict | None, Any]:
+    """What a checkpoint keeps of the rows not logged yet: the rows, and the policies
+    of their evaluations stacked in the order of their steps (None, None: none)."""
+    if not waiting:
+        return None, None
+    steps = [step for step, _, evaluated in waiting if evaluated]
+    policies = jax.tree.map(lambda *p: jnp.stack(p), *(evaluating[s] for s in steps)
+                            ) if steps else None
+    return {"rows": [[step, rows, evaluated] for step, rows, evaluated in waiting],
+            "evaluated": steps}, policies
+
+
+def _unlogged_rows(ckpts: checkpoint.Checkpoints, step: int, policy_template,
+                   logged_up_to: int, evaluate: Callable[[Any, int], dict]
+                   ) -> tuple[list[tuple[int, list[dict], bool]], dict[int, dict]]:
+    """The rows the checkpoint at `step` holds unlogged, past `logged_up_to` (a kill
+    after the save may have logged some), and their evaluations: `evaluate(policy,
+    step)`, each run again on its own (the same keys, so the same results)."""
+    record = ckpts.restore_unlogged(step)
+    if record is None:
+        return [], {}
+    steps = record["evaluated"]
+    policies = ckpts.restore_unlogged_policies(step, jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct((len(steps), *x.shape), x.dtype), policy_template)
+    ) if steps else None
+    waiting = [(s, rows, evaluated) for s, rows, evaluated in record["rows"]
+               if s > logged_up_to]
+    results = {s: evaluate(jax.tree.map(lambda x: x[i], policies), s)
+               for i, s in enumerate(steps) if s > logged_up_to}
+    return waiting, results
 
 
 def _evaluations(rows: list[dict],

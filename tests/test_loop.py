@@ -42,6 +42,9 @@ def read_rows(stage_dir):
 
 
 def read_walled_rows(stage_dir):
+    """metrics.csv's rows; none before the logger wrote one."""
+    if not (stage_dir / "metrics.csv").exists():
+        return []
     with (stage_dir / "metrics.csv").open() as handle:
         return list(csv.DictReader(handle))
 
@@ -128,9 +131,11 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypat
     assert run(stopped) == json.loads((stopped / loop.SUMMARY).read_text())
 
 
-@pytest.mark.parametrize("alongside", [False, True])
+@pytest.mark.parametrize("alongside, logged", [(False, [128, 256]), (True, [])])
 def test_a_signal_stops_the_stage_with_a_checkpoint_of_the_step_it_reached(
-        tmp_path, monkeypatch, alongside):
+        tmp_path, monkeypatch, alongside, logged):
+    """Without waiting for evaluations in flight (alongside, 128's comes in at 384):
+    the checkpoint keeps their rows, which the resume logs."""
     # Checkpoints only at the end: the stop's checkpoint is the only one before it.
     through = run(tmp_path / "through", alongside=alongside, checkpoint_every=0)
     original_update = logging.Progress.update
@@ -148,7 +153,7 @@ def test_a_signal_stops_the_stage_with_a_checkpoint_of_the_step_it_reached(
     assert (stop.value.env_steps, stop.value.signum) == (256, signal.SIGTERM)
     assert checkpoint.Checkpoints(stopped, meta()).latest_step() == 256
     assert not (stopped / loop.SUMMARY).exists()
-    assert [int(r["env_steps"]) for r in read_rows(stopped)] == [128, 256]
+    assert [int(r["env_steps"]) for r in read_rows(stopped)] == logged
     resumed = run(stopped, alongside=alongside, checkpoint_every=0)
     assert read_rows(stopped) == read_rows(tmp_path / "through")
     assert resumed["evaluations"] == through["evaluations"]
@@ -459,14 +464,15 @@ def test_progress_line_says_when_its_steps_are_each_of_several_agents():
 
 def test_evaluations_alongside_training_equal_separate_ones(tmp_path):
     """Same rows, same evaluations; an evaluation episode (20 steps) outlasts a call (16
-    steps), so results come in calls later and checkpoints wait for their rows."""
+    steps), so results come in calls later, and checkpoints keep the rows not logged."""
     separate = run(tmp_path / "separate", num_seeds=2)
     saved = []
     original_save = checkpoint.Checkpoints.save
 
-    def recording_save(self, step, state):
-        saved.append((step, [int(r["env_steps"]) for r in read_rows(tmp_path / "alongside")]))
-        original_save(self, step, state)
+    def recording_save(self, step, state, unlogged=None, unlogged_policies=None):
+        saved.append((step, [int(r["env_steps"]) for r in read_rows(tmp_path / "alongside")],
+                      unlogged and [row[0] for row in unlogged["rows"]]))
+        original_save(self, step, state, unlogged, unlogged_policies)
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(checkpoint.Checkpoints, "save", recording_save)
@@ -474,19 +480,49 @@ def test_evaluations_alongside_training_equal_separate_ones(tmp_path):
     assert read_rows(tmp_path / "alongside") == read_rows(tmp_path / "separate")
     assert alongside["evaluations"] == separate["evaluations"]
     assert len(alongside["evaluations"]) == 4
-    # Due every 128 steps, each written (the state of its step) once every row up to its
-    # step is logged: 128 once its evaluation is in, at 384; 256 and 384 give way to the
-    # final one, due while they wait.
-    assert [step for step, _ in saved] == [128, 512]
-    assert saved[0][1] == [128, 128]  # both seeds' rows, and 256's not yet
-    assert saved[1][1] == [s for s in (128, 256, 384, 512) for _ in range(2)]
+    # Due every 128 steps, each written at its step: 128's row comes in at 384 (its
+    # evaluation two calls later), so the checkpoints before hold the rows not logged.
+    assert saved == [(128, [], [128]), (256, [], [128, 256]),
+                     (384, [128, 128], [256, 384]),
+                     (512, [s for s in (128, 256, 384, 512) for _ in range(2)], None)]
+
+
+def test_a_resume_evaluates_again_the_rows_its_checkpoint_kept(tmp_path, monkeypatch):
+    through = run(tmp_path / "through", num_seeds=2, alongside=True)
+    # Killed as 128's row is logged, at 384: the checkpoint at 256 holds 128 and 256.
+    run_killed_at_log(monkeypatch, 1, tmp_path / "stopped", num_seeds=2, alongside=True)
+    stopped = tmp_path / "stopped"
+    assert read_rows(stopped) == []
+    ckpts = checkpoint.Checkpoints(stopped, meta(2))
+    assert ckpts.latest_step() == 256
+    assert ckpts.restore_unlogged(256)["evaluated"] == [128, 256]
+    ckpts.close()
+    evaluated = []
+    original = loop.evaluate_seeds
+
+    def recording_evaluate(trainer, env, policy, key, batching=None):
+        evaluated.append(jax.tree.leaves(policy)[0].shape[0])
+        return original(trainer, env, policy, key, batching)
+
+    monkeypatch.setattr(loop, "evaluate_seeds", recording_evaluate)
+    resumed = run(stopped, num_seeds=2, alongside=True)
+    assert evaluated == [2, 2]  # 128's and 256's, both seeds; the rest alongside
+    assert read_rows(stopped) == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
 
 
 def test_stopped_and_resumed_run_alongside_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     through = run(tmp_path / "through", alongside=True)
-    run_killed_at_log(monkeypatch, 4, tmp_path / "stopped", alongside=True)  # 128 was saved
+    # Killed as the final rows are logged: the checkpoint at 384 holds 256 and 384, which
+    # were logged before the kill, so the resume keeps them and evaluates nothing again.
+    run_killed_at_log(monkeypatch, 4, tmp_path / "stopped", alongside=True)
     assert [int(r["env_steps"]) for r in read_rows(tmp_path / "stopped")] == [128, 256, 384]
+    evaluated = []
+    original = loop.evaluate_seeds
+    monkeypatch.setattr(loop, "evaluate_seeds",
+                        lambda *args, **kwargs: evaluated.append(1) or original(*args, **kwargs))
     resumed = run(tmp_path / "stopped", alongside=True)
+    assert evaluated == []
     assert read_rows(tmp_path / "stopped") == read_rows(tmp_path / "through")
     assert resumed["evaluations"] == through["evaluations"]
 
