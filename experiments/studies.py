@@ -13,6 +13,9 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - table5: T_threshold at 0.8 and 1.2 times its default;
 - table6: η at 1e-5 and 5e-5; table7: λ at 1e-2 and 1e-4;
 - f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5);
+- tables_halfcheetah_fast: Tables 3-7's variants at preset=fast, each sharing the
+  stages it can with table1_halfcheetah_fast (restore it with --unpack-dir
+  experiments/carry): the paper's tables at a GPU's budget, not the paper's;
 - readings_idp_cpu (not the paper's): readings of the reverse weight, its surrogate and
   optimizer, TCRL's start, the terms behind the selectivity, the attack at every budget
   and the attacker's critic and log-std, Eq. 5's reward bonus, on
@@ -510,6 +513,17 @@ STUDIES = {
             _hopper_cpu("negated_advantage", NEGATED_ADVANTAGE)),
         reference=HOPPER_CPU),
 }
+# Tables 3-7 at the GPU preset, not the paper's budget: each variant on the Table 1
+# halfcheetah run with preset=fast (experiments/carry/), whose first stages it shares.
+CHEETAH_FAST = Run("table1_halfcheetah_fast", "halfcheetah",
+                   ("preset=fast", "checkpoint_env_state=false"), CHEETAH.paper)
+STUDIES["tables_halfcheetah_fast"] = Study(
+    "Tables 3-7 at preset=fast (halfcheetah; not the paper's budget)",
+    (CHEETAH_FAST, *(dataclasses.replace(run, name=f"{run.name}_fast",
+                                         overrides=(*CHEETAH_FAST.overrides, *run.overrides))
+                     for table in ("table3", "table4", "table5", "table6", "table7")
+                     for run in STUDIES[table].runs if run.name != CHEETAH.name)),
+    reference=CHEETAH_FAST)
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
            for name, study in STUDIES.items()}
 

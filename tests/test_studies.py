@@ -24,7 +24,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11
 
 
 def test_halved_perturbation_halves_each_range():
@@ -90,8 +90,16 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
                                  studies.HOPPER_CPU) == two
     # A study with its own reference: the overrides it shares with it are not its own.
     readings = ("readings_hopper_fast", "readings_idp_cpu", "readings_hopper_cpu")
+    fast = studies.STUDIES["tables_halfcheetah_fast"]
     assert all(studies.STUDIES[name].reference == studies.CHEETAH
-               for name in studies.STUDIES if name not in readings)
+               for name in studies.STUDIES if name not in (*readings, "tables_halfcheetah_fast"))
+    # The paper tables at preset=fast share with the fast reference what the paper
+    # preset's share with theirs.
+    assert fast.reference == fast.runs[0] == studies.CHEETAH_FAST
+    assert len(fast.runs) == 11
+    for run in fast.runs[1:]:
+        paper_preset = runs[run.name.removesuffix("_fast")]
+        assert studies.shared_stages(run, fast.reference) == studies.shared_stages(paper_preset)
     for name in readings:
         study = studies.STUDIES[name]
         assert study.reference == study.runs[0]
