@@ -123,9 +123,11 @@ def read_metrics(path: pathlib.Path) -> tuple[list[str] | None, list[dict]]:
 class MetricsLogger:
     """metrics.csv (one row per seed per log step) and TensorBoard events (the mean
     over seeds). Resuming after step S keeps the rows up to S and drops the rest,
-    with TensorBoard's events after S purged the same way."""
+    with TensorBoard's events after S purged the same way; with `rows_per_step`, also
+    a last step with fewer rows (a kill mid-write), which the resume logs again."""
 
-    def __init__(self, stage_dir: pathlib.Path, resume_after: int | None = None):
+    def __init__(self, stage_dir: pathlib.Path, resume_after: int | None = None,
+                 rows_per_step: int | None = None):
         from tensorboardX import SummaryWriter
 
         self._path = stage_dir / "metrics.csv"
@@ -136,6 +138,10 @@ class MetricsLogger:
             self._fields, rows = read_metrics(self._path)
             self._rows = [row for row in rows
                           if resume_after is not None and row["env_steps"] <= resume_after]
+            if rows_per_step and self._rows:
+                last = self._rows[-1]["env_steps"]
+                if sum(row["env_steps"] == last for row in self._rows) < rows_per_step:
+                    self._rows = [row for row in self._rows if row["env_steps"] != last]
             self._rewrite()
         self._tb = SummaryWriter(str(stage_dir / "tensorboard"),
                                  purge_step=None if resume_after is None else resume_after + 1

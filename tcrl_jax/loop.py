@@ -23,7 +23,7 @@ import json
 import math
 import pathlib
 import time
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -382,7 +382,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     env, eval_env, eval_key = sharding.replicate((env, eval_env, eval_key), mesh)
     if mesh.devices.size > 1 and sharding.is_primary():
         print(f"[{name}] {sharding.describe(state, mesh)}")
-    logger = MetricsLogger(stage_dir, resume_after=resumed_at)
+    logger = MetricsLogger(stage_dir, resume_after=resumed_at, rows_per_step=num_seeds)
     progress = Progress(name, schedule.total_steps, agents=num_seeds)
     last_return = np.full(num_seeds, np.nan)
     eval_keys = evaluation.group_keys(list(eval_groups)) if eval_groups else evaluation.EVAL_KEYS
@@ -396,11 +396,11 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     results: dict[int, dict] = {}
     evaluating: dict[int, Any] = {}
     if resumed_at is not None:
-        waiting, results = _unlogged_rows(
+        # Every process evaluates the same rows again: process 0's log decides which.
+        waiting, evaluating = _unlogged_rows(
             ckpts, resumed_at, jax.eval_shape(lambda t: t.policy(), template),
-            int(previous[-1]["env_steps"]) if previous else -1,
-            lambda p, step: sharding.to_host(evaluate_seeds(
-                trainer, eval_env, p, jax.random.fold_in(eval_key, step))))
+            sharding.agree(int(previous[-1]["env_steps"]) if previous else -1))
+        evaluating = sharding.replicate(evaluating, mesh)
     # wall_s counts this stage's training time over every process that ran it (a resume
     # continues from the last kept row), so that speed reads off metrics.csv.
     wall_before = 0.0
@@ -430,7 +430,12 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     started = time.perf_counter()
     collects = int(sharding.to_host(state.collects).reshape(-1)[0])
     try:
-        log_ready()  # what a resume evaluated again
+        for step, policy in list(evaluating.items()):  # a resume's, each on its own
+            results[step] = sharding.to_host(evaluate_seeds(
+                trainer, eval_env, policy, jax.random.fold_in(eval_key, step)))
+            if signum := stopping.asked():  # its checkpoint still holds them all
+                raise stopping.Stopped(name, resumed_at, signum)
+        log_ready()
         while collects < schedule.total_collects:
             before = collects * schedule.steps_per_collect
             chunk = min(schedule.collects_per_call, schedule.total_collects - collects)
@@ -488,11 +493,11 @@ def _unlogged_record(waiting: list[tuple[int, list[dict], bool]],
 
 
 def _unlogged_rows(ckpts: checkpoint.Checkpoints, step: int, policy_template,
-                   logged_up_to: int, evaluate: Callable[[Any, int], dict]
-                   ) -> tuple[list[tuple[int, list[dict], bool]], dict[int, dict]]:
+                   logged_up_to: int) -> tuple[list[tuple[int, list[dict], bool]],
+                                               dict[int, Any]]:
     """The rows the checkpoint at `step` holds unlogged, past `logged_up_to` (a kill
-    after the save may have logged some), and their evaluations: `evaluate(policy,
-    step)`, each run again on its own (the same keys, so the same results)."""
+    after the save may have logged some), and the policies their evaluations evaluate,
+    by step: run again on their own with the same keys, they give the same results."""
     record = ckpts.restore_unlogged(step)
     if record is None:
         return [], {}
@@ -502,9 +507,8 @@ def _unlogged_rows(ckpts: checkpoint.Checkpoints, step: int, policy_template,
     ) if steps else None
     waiting = [(s, rows, evaluated) for s, rows, evaluated in record["rows"]
                if s > logged_up_to]
-    results = {s: evaluate(jax.tree.map(lambda x: x[i], policies), s)
-               for i, s in enumerate(steps) if s > logged_up_to}
-    return waiting, results
+    return waiting, {s: jax.tree.map(lambda x: x[i], policies)
+                     for i, s in enumerate(steps) if s > logged_up_to}
 
 
 def _evaluations(rows: list[dict],

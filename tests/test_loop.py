@@ -527,6 +527,51 @@ def test_stopped_and_resumed_run_alongside_equals_an_uninterrupted_one(tmp_path,
     assert resumed["evaluations"] == through["evaluations"]
 
 
+def test_a_step_half_written_by_a_kill_is_logged_again_whole(tmp_path, monkeypatch):
+    through = run(tmp_path / "through", num_seeds=2, alongside=True)
+    original_log = logging.MetricsLogger.log
+
+    def killed_mid_write(self, step, rows):
+        if step == 256:  # the final chunk logs 256, 384 and 512; the checkpoint at 384 holds 256
+            original_log(self, step, rows[:1])
+            raise KeyboardInterrupt("simulated kill")
+        original_log(self, step, rows)
+
+    monkeypatch.setattr(logging.MetricsLogger, "log", killed_mid_write)
+    stopped = tmp_path / "stopped"
+    with pytest.raises(KeyboardInterrupt):
+        run(stopped, num_seeds=2, alongside=True)
+    monkeypatch.setattr(logging.MetricsLogger, "log", original_log)
+    assert [(r["env_steps"], r["seed"]) for r in read_rows(stopped)] == [
+        ("128", "0"), ("128", "1"), ("256", "0")]
+    resumed = run(stopped, num_seeds=2, alongside=True)
+    assert read_rows(stopped) == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
+
+
+def test_a_signal_during_a_resumes_evaluations_stops_it_at_its_checkpoint(tmp_path,
+                                                                          monkeypatch):
+    run_killed_at_log(monkeypatch, 1, tmp_path / "stopped", num_seeds=2, alongside=True)
+    original = loop.evaluate_seeds
+
+    def evaluate_then_signal(*args, **kwargs):
+        result = original(*args, **kwargs)
+        signal.raise_signal(signal.SIGTERM)
+        return result
+
+    monkeypatch.setattr(loop, "evaluate_seeds", evaluate_then_signal)
+    with stopping.requests(), pytest.raises(stopping.Stopped) as stop:
+        run(tmp_path / "stopped", num_seeds=2, alongside=True)
+    assert stop.value.env_steps == 256  # after the first of its two evaluations
+    monkeypatch.setattr(loop, "evaluate_seeds", original)
+    assert read_rows(tmp_path / "stopped") == []
+    assert checkpoint.Checkpoints(tmp_path / "stopped", meta(2)).latest_step() == 256
+    through = run(tmp_path / "through", num_seeds=2, alongside=True)
+    resumed = run(tmp_path / "stopped", num_seeds=2, alongside=True)
+    assert read_rows(tmp_path / "stopped") == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
+
+
 def test_evaluator_alongside_waits_for_episodes_and_frees_a_slot_when_all_are_busy():
     ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
     keys, eval_key = loop.keys_for_seeds(0, 2)
