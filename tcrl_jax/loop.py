@@ -170,6 +170,13 @@ def _evaluate_seeds(evaluator: Evaluation, env, policy, key, batching: str | Non
     return _map_with_env(evaluator.trainer.evaluate, env, (policy, keys), batching)
 
 
+def _evaluate_at(trainer, eval_env, policy, eval_key: jax.Array, step: int) -> dict:
+    """`evaluate_seeds` on its own, keyed as a stage keys its evaluation at `step`, on
+    the host."""
+    return sharding.to_host(evaluate_seeds(trainer, eval_env, policy,
+                                           jax.random.fold_in(eval_key, step)))
+
+
 def evaluate_before_training(stage_dir: pathlib.Path, trainer, eval_env, policy,
                              eval_key: jax.Array) -> dict[str, list[float]]:
     """Every seed's starting `policy` evaluated before `run_stage` trains it, keyed as
@@ -179,8 +186,7 @@ def evaluate_before_training(stage_dir: pathlib.Path, trainer, eval_env, policy,
     path = stage_dir / START_RETURNS
     if path.exists():
         return json.loads(path.read_text())
-    found = sharding.to_host(evaluate_seeds(trainer, eval_env, policy,
-                                            jax.random.fold_in(eval_key, 0)))
+    found = _evaluate_at(trainer, eval_env, policy, eval_key, 0)
     result = {metric: [float(v) for v in values] for metric, values in found.items()
               if metric not in ("eval_returns", "eval_lengths")}
     stage_dir.mkdir(parents=True, exist_ok=True)
@@ -431,8 +437,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     collects = int(sharding.to_host(state.collects).reshape(-1)[0])
     try:
         for step, policy in list(evaluating.items()):  # a resume's, each on its own
-            results[step] = sharding.to_host(evaluate_seeds(
-                trainer, eval_env, policy, jax.random.fold_in(eval_key, step)))
+            results[step] = _evaluate_at(trainer, eval_env, policy, eval_key, step)
             if signum := stopping.asked():  # its checkpoint still holds them all
                 raise stopping.Stopped(name, resumed_at, signum)
         log_ready()
