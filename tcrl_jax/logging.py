@@ -120,16 +120,52 @@ def read_metrics(path: pathlib.Path) -> tuple[list[str] | None, list[dict]]:
         return reader.fieldnames, rows
 
 
+class TensorBoardScalars:
+    """TensorBoard scalar events written and flushed before `add` returns.
+    tensorboardX's SummaryWriter hands events to a thread that writes them later, so
+    that a kill after its flush() can still lose them; this writes the same events
+    itself. `purge_from` (a restart) hides the directory's earlier events at steps
+    from it on, as SummaryWriter's purge_step does. tensorboardX names an event file by
+    the second and host it opens in, and a second file opened in that second would
+    truncate the first: the suffix keeps names unique, in the order TensorBoard reads
+    them."""
+
+    def __init__(self, log_dir: pathlib.Path, purge_from: int | None = None):
+        from tensorboardX.event_file_writer import EventsWriter
+
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self._file = EventsWriter(str(log_dir / "events"), f".{time.time_ns()}")
+        if purge_from is not None:
+            from tensorboardX.proto.event_pb2 import Event, SessionLog
+
+            self._write(Event(wall_time=time.time(), step=purge_from,
+                              session_log=SessionLog(status=SessionLog.START)))
+
+    def _write(self, event) -> None:
+        self._file.write_event(event)
+        self._file.flush()
+
+    def add(self, step: int, scalars: dict[str, float]) -> None:
+        from tensorboardX.proto.event_pb2 import Event
+        from tensorboardX.proto.summary_pb2 import Summary
+
+        self._write(Event(wall_time=time.time(), step=step, summary=Summary(value=[
+            Summary.Value(tag=name, simple_value=value) for name, value in scalars.items()])))
+
+    def close(self) -> None:
+        self._file.close()
+
+
 class MetricsLogger:
     """metrics.csv (one row per seed per log step) and TensorBoard events (the mean
-    over seeds). Resuming after step S keeps the rows up to S and drops the rest,
-    with TensorBoard's events after S purged the same way; with `rows_per_step`, also
-    a last step with fewer rows (a kill mid-write), which the resume logs again."""
+    over seeds). Resuming after step S keeps the rows up to S and drops the rest;
+    with `rows_per_step`, also a last step with fewer rows (a kill mid-write), which
+    the resume logs again. A step goes to TensorBoard before metrics.csv, and a resume
+    purges TensorBoard's events from the first step it logs again (the one after the
+    last kept row), so that a kill between the two writes loses no TensorBoard point."""
 
     def __init__(self, stage_dir: pathlib.Path, resume_after: int | None = None,
                  rows_per_step: int | None = None):
-        from tensorboardX import SummaryWriter
-
         self._path = stage_dir / "metrics.csv"
         self._fields: list[str] | None = None
         self._rows: list[dict] = []
@@ -143,9 +179,11 @@ class MetricsLogger:
                 if sum(row["env_steps"] == last for row in self._rows) < rows_per_step:
                     self._rows = [row for row in self._rows if row["env_steps"] != last]
             self._rewrite()
-        self._tb = SummaryWriter(str(stage_dir / "tensorboard"),
-                                 purge_step=None if resume_after is None else resume_after + 1
-                                 ) if self._writes else None
+        purge_from = None
+        if resume_after is not None:
+            purge_from = self._rows[-1]["env_steps"] + 1 if self._rows else 0
+        self._tb = TensorBoardScalars(stage_dir / "tensorboard", purge_from
+                                      ) if self._writes else None
 
     def _rewrite(self) -> None:
         if not self._writes:
@@ -170,19 +208,19 @@ class MetricsLogger:
         self._rows += rows
         if not self._writes:
             return
+        means = {}
+        for name in rows[0]:
+            if name in ("env_steps", "seed", WALL_KEY):
+                continue
+            values = [row[name] for row in rows if isinstance(row[name], (int, float))]
+            if finite := [v for v in values if math.isfinite(v)]:
+                means[name] = sum(finite) / len(finite)
+        self._tb.add(step, means)
         with self._path.open("a", newline="") as handle:
             writer = csv.DictWriter(handle, self._fields, extrasaction="ignore")
             if new:
                 writer.writeheader()
             writer.writerows(rows)
-        for name in rows[0]:
-            if name in ("env_steps", "seed", WALL_KEY):
-                continue
-            values = [row[name] for row in rows if isinstance(row[name], (int, float))]
-            finite = [v for v in values if math.isfinite(v)]
-            if finite:
-                self._tb.add_scalar(name, sum(finite) / len(finite), step)
-        self._tb.flush()
 
     def close(self) -> None:
         if self._tb is not None:
