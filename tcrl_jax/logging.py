@@ -162,7 +162,8 @@ class MetricsLogger:
     with `rows_per_step`, also a last step with fewer rows (a kill mid-write), which
     the resume logs again. A step goes to TensorBoard before metrics.csv, and a resume
     purges TensorBoard's events from the first step it logs again (the one after the
-    last kept row), so that a kill between the two writes loses no TensorBoard point."""
+    last kept row; 0 for a stage started again), so that a kill between the two writes
+    loses no TensorBoard point and no step shows twice."""
 
     def __init__(self, stage_dir: pathlib.Path, resume_after: int | None = None,
                  rows_per_step: int | None = None):
@@ -179,9 +180,9 @@ class MetricsLogger:
                 if sum(row["env_steps"] == last for row in self._rows) < rows_per_step:
                     self._rows = [row for row in self._rows if row["env_steps"] != last]
             self._rewrite()
-        purge_from = None
-        if resume_after is not None:
-            purge_from = self._rows[-1]["env_steps"] + 1 if self._rows else 0
+        # Events of a killed attempt past the kept rows (all of them, when a stage starts
+        # again from no checkpoint) are hidden: every step is logged again.
+        purge_from = self._rows[-1]["env_steps"] + 1 if self._rows else 0
         self._tb = TensorBoardScalars(stage_dir / "tensorboard", purge_from
                                       ) if self._writes else None
 

@@ -104,3 +104,17 @@ def test_a_kill_between_the_two_writes_of_a_step_loses_no_tensorboard_point(
     _, logged = read_metrics(tmp_path / "metrics.csv")
     assert [row["env_steps"] for row in logged] == [0, 0, 10, 10, 20, 20, 30, 30, 40, 40]
     assert _tensorboard_steps(tmp_path / "tensorboard", "episode_return") == [0, 10, 20, 30, 40]
+
+
+def test_a_stage_started_again_before_its_first_checkpoint_shows_each_step_once(tmp_path):
+    first = MetricsLogger(tmp_path)
+    for step in (0, 10):
+        first.log(step, [{"seed": 0, "episode_return": 1.0}])
+    # Killed before any checkpoint: the stage starts again from step 0.
+    again = MetricsLogger(tmp_path)
+    for step in (0, 10, 20):
+        again.log(step, [{"seed": 0, "episode_return": 2.0}])
+    again.close()
+    _, logged = read_metrics(tmp_path / "metrics.csv")
+    assert [row["env_steps"] for row in logged] == [0, 10, 20]
+    assert _tensorboard_steps(tmp_path / "tensorboard", "episode_return") == [0, 10, 20]
