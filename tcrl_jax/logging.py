@@ -134,12 +134,17 @@ class TensorBoardScalars:
         from tensorboardX.event_file_writer import EventsWriter
 
         log_dir.mkdir(parents=True, exist_ok=True)
+        restart = any(log_dir.glob("*tfevents*"))
         self._file = EventsWriter(str(log_dir / "events"), f".{time.time_ns()}")
         if purge_from is not None:
             from tensorboardX.proto.event_pb2 import Event, SessionLog
 
-            self._write(Event(wall_time=time.time(), step=purge_from,
-                              session_log=SessionLog(status=SessionLog.START)))
+            # TensorBoard's server takes a run's first START for its session's start
+            # and purges on later ones only; files written by SummaryWriter without a
+            # purge_step (runs before this class) hold none, so a restart writes two.
+            for _ in range(2 if restart else 1):
+                self._write(Event(wall_time=time.time(), step=purge_from,
+                                  session_log=SessionLog(status=SessionLog.START)))
 
     def _write(self, event) -> None:
         self._file.write_event(event)

@@ -51,11 +51,13 @@ def test_duration_reads_as_seconds_minutes_or_hours(seconds, text):
 def _tensorboard_steps(log_dir, tag: str) -> list[int]:
     """The steps TensorBoard shows for `tag`: its event files read in name order (as
     TensorBoard does), each a TFRecord stream (u64 length, u32 crc, event, u32 crc), a
-    SessionLog.START at step p hiding the events read before it at steps >= p (what
-    TensorBoard's event accumulator does on a restart in files of version 2)."""
+    SessionLog.START at step p hiding the events read before it at steps >= p, except
+    the run's first START, which TensorBoard's server (plugin_event_accumulator) takes
+    for the session's start."""
     from tensorboardX.proto import event_pb2
 
     steps: list[int] = []
+    started = False
     for path in sorted(log_dir.iterdir()):
         data = path.read_bytes()
         at = 0
@@ -64,7 +66,9 @@ def _tensorboard_steps(log_dir, tag: str) -> list[int]:
             event = event_pb2.Event.FromString(data[at + 12:at + 12 + length])
             at += 12 + length + 4
             if event.session_log.status == event_pb2.SessionLog.START:
-                steps = [s for s in steps if s < event.step]
+                if started:
+                    steps = [s for s in steps if s < event.step]
+                started = True
             if any(value.tag == tag for value in event.summary.value):
                 steps.append(event.step)
     return steps
@@ -117,4 +121,22 @@ def test_a_stage_started_again_before_its_first_checkpoint_shows_each_step_once(
     again.close()
     _, logged = read_metrics(tmp_path / "metrics.csv")
     assert [row["env_steps"] for row in logged] == [0, 10, 20]
+    assert _tensorboard_steps(tmp_path / "tensorboard", "episode_return") == [0, 10, 20]
+
+
+def test_a_run_logged_by_tensorboardx_summary_writer_resumes_without_a_step_twice(tmp_path):
+    """Runs logged before TensorBoardScalars hold SummaryWriter's event files, which
+    have no START: the resume's must still hide the steps it logs again."""
+    from tensorboardX import SummaryWriter
+
+    old = SummaryWriter(str(tmp_path / "tensorboard"))
+    with (tmp_path / "metrics.csv").open("w") as handle:
+        handle.write("env_steps,seed,episode_return\n")
+        for step in (0, 10, 20):
+            handle.write(f"{step},0,1.0\n")
+            old.add_scalar("episode_return", 1.0, step)
+    old.close()
+    resumed = MetricsLogger(tmp_path, resume_after=10)
+    resumed.log(20, [{"seed": 0, "episode_return": 2.0}])
+    resumed.close()
     assert _tensorboard_steps(tmp_path / "tensorboard", "episode_return") == [0, 10, 20]
