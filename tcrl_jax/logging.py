@@ -124,27 +124,26 @@ class TensorBoardScalars:
     """TensorBoard scalar events written and flushed before `add` returns.
     tensorboardX's SummaryWriter hands events to a thread that writes them later, so
     that a kill after its flush() can still lose them; this writes the same events
-    itself. `purge_from` (a restart) hides the directory's earlier events at steps
-    from it on, as SummaryWriter's purge_step does. tensorboardX names an event file by
+    itself. It starts with a SessionLog.START at `purge_from`, which on a restart
+    hides the directory's earlier events at steps from it on (SummaryWriter's
+    purge_step). tensorboardX names an event file by
     the second and host it opens in, and a second file opened in that second would
     truncate the first: the suffix keeps names unique, in the order TensorBoard reads
     them."""
 
-    def __init__(self, log_dir: pathlib.Path, purge_from: int | None = None):
+    def __init__(self, log_dir: pathlib.Path, purge_from: int = 0):
         from tensorboardX.event_file_writer import EventsWriter
+        from tensorboardX.proto.event_pb2 import Event, SessionLog
 
         log_dir.mkdir(parents=True, exist_ok=True)
         restart = any(log_dir.glob("*tfevents*"))
         self._file = EventsWriter(str(log_dir / "events"), f".{time.time_ns()}")
-        if purge_from is not None:
-            from tensorboardX.proto.event_pb2 import Event, SessionLog
-
-            # TensorBoard's server takes a run's first START for its session's start
-            # and purges on later ones only; files written by SummaryWriter without a
-            # purge_step (runs before this class) hold none, so a restart writes two.
-            for _ in range(2 if restart else 1):
-                self._write(Event(wall_time=time.time(), step=purge_from,
-                                  session_log=SessionLog(status=SessionLog.START)))
+        # TensorBoard's server takes a run's first START for its session's start and
+        # purges on later ones only; files written by SummaryWriter without a
+        # purge_step (runs before this class) hold none, so a restart writes two.
+        for _ in range(2 if restart else 1):
+            self._write(Event(wall_time=time.time(), step=purge_from,
+                              session_log=SessionLog(status=SessionLog.START)))
 
     def _write(self, event) -> None:
         self._file.write_event(event)
