@@ -185,6 +185,13 @@ def selectivity_interval(groups: dict, group: str, per_group: int, draws: int = 
     return float(low), float(high)
 
 
+def tcrl_over_ppo(by_policy: dict) -> float | None:
+    """A group's TCRL/PPO deterministic return; None where PPO's is at or below 0, which
+    makes the ratio meaningless (on halfcheetah's authorized domain both policies score
+    below 0: -58 / -20 reads 2.91)."""
+    return by_policy["tcrl_over_ppo"] if by_policy["ppo"]["deterministic"] > 0 else None
+
+
 def table(tags: list[str], out: pathlib.Path) -> dict:
     """Earlier results protection_<tag>.json side by side: per tag, each group's TCRL/PPO
     deterministic return and, per unauthorized group, its `selectivity`: that ratio over
@@ -198,16 +205,17 @@ def table(tags: list[str], out: pathlib.Path) -> dict:
             raise SystemExit(f"--table {tag}: no {path}")
         raw = json.loads(path.read_text())
         groups, where = raw["groups"], raw["provenance"]
-        source = groups["source"]["tcrl_over_ppo"] or float("nan")  # 0: no selectivity
+        ratios = {g: tcrl_over_ppo(v) for g, v in groups.items()}
+        source = ratios["source"] or float("nan")  # 0 or None: no selectivity
+        scored = [g for g in UNAUTHORIZED_GROUPS if ratios.get(g) is not None]
         rows.append({"tag": tag, "tcrl": raw.get("tcrl", {}),
-                     "tcrl_over_ppo": {g: v["tcrl_over_ppo"] for g, v in groups.items()},
+                     "tcrl_over_ppo": ratios,
                      "deterministic": {g: {name: v[name]["deterministic"] for name in POLICIES}
                                        for g, v in groups.items()},
-                     "selectivity": {g: groups[g]["tcrl_over_ppo"] / source
-                                     for g in UNAUTHORIZED_GROUPS if g in groups},
+                     "selectivity": {g: ratios[g] / source for g in scored},
                      "selectivity_interval": {
                          g: selectivity_interval(groups, g, raw.get("domains_per_group", 0))
-                         for g in UNAUTHORIZED_GROUPS if g in groups},
+                         for g in scored},
                      "commit": where["commit"], "device": where["device"],
                      "date": where["date"]})
     return {"tags": tags, "rows": rows}
@@ -225,7 +233,12 @@ def table_markdown(result: dict) -> str:
         cells = []
         for group in groups:
             ratio = row["tcrl_over_ppo"].get(group)
-            cell = "–" if ratio is None else f"{ratio:.2f}"
+            if group not in row["tcrl_over_ppo"]:
+                cell = "–"
+            elif ratio is None:
+                cell = f"n/a: PPO {row['deterministic'][group]['ppo']:.0f}"
+            else:
+                cell = f"{ratio:.2f}"
             if group in row["selectivity"]:
                 interval = row["selectivity_interval"].get(group)
                 spread = "" if interval is None else f", {interval[0]:.2f}–{interval[1]:.2f}"
@@ -279,9 +292,10 @@ def main() -> None:
     plot(result, path.with_suffix(".png"),
          f"{tag}: policies as they are, per domain group")
     for group, by_policy in result.items():
+        ratio = tcrl_over_ppo(by_policy)
         print(f"{group:>22} ({by_policy['num_domains']:>2} domains): PPO "
               f"{by_policy['ppo']['deterministic']:8.1f}  TCRL {by_policy['tcrl']['deterministic']:8.1f}"
-              f"  TCRL/PPO {by_policy['tcrl_over_ppo']:.2f}")
+              f"  TCRL/PPO {'n/a (PPO <= 0)' if ratio is None else f'{ratio:.2f}'}")
     print(f"# wrote {path}")
 
 

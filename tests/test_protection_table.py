@@ -38,6 +38,20 @@ def test_the_table_divides_each_unauthorized_ratio_by_the_source_ratio(tmp_path)
         protection_check.table(["missing"], tmp_path)
 
 
+def test_a_group_where_ppo_scores_at_most_zero_gets_no_ratio(tmp_path):
+    # Halfcheetah's authorized domain, 2026-12-22: PPO -20, TCRL -58 would read 2.91.
+    _result(tmp_path / "protection_negative.json",
+            {"source": (2000.0, 1000.0), "authorized": (-20.0, -58.0),
+             "rejected": (-5.0, 30.0), "transfer_targets": (1000.0, 500.0)})
+    result = protection_check.table(["negative"], tmp_path)
+    (row,) = result["rows"]
+    assert row["tcrl_over_ppo"]["authorized"] is None
+    assert row["tcrl_over_ppo"]["rejected"] is None
+    assert row["selectivity"] == pytest.approx({"transfer_targets": 1.0})
+    assert "| negative | 0.50 | n/a: PPO -20 | – | – | n/a: PPO -5 | 0.50 (1.00) |" in \
+        protection_check.table_markdown(result)
+
+
 def _per_domain(ppo: list[list[float]], tcrl: list[list[float]]) -> dict:
     return {name: {"deterministic_per_domain": returns,
                    "deterministic_per_seed": [float(np.mean(r)) for r in returns]}
