@@ -7,8 +7,9 @@ runs `collects_per_call` iterations in one `lax.scan`, then the host writes one
 metrics row per seed, evaluates when due, and checkpoints when due. Evaluations
 alongside training (`EvaluationsAlongside`) come in calls after their step: a row
 waits for its evaluation. A due checkpoint waits for nothing: it keeps the rows not
-logged yet with the policies their evaluations evaluate, which a resume evaluates
-again (on their own, with the same keys) and logs before it trains. A stage folder
+logged yet with the policies their evaluations evaluate, which a resume starts again
+(same keys, same results) as the stage starts its own, so that alongside training
+they cost no program of their own. A stage folder
 with a `summary.json` is finished; one with checkpoints resumes from the latest,
 dropping metrics rows logged after it, so a resumed run writes what an
 uninterrupted one would. A stop asked for by a signal (`stopping.py`) ends the stage
@@ -230,9 +231,10 @@ class SeparateEvaluations:
     def train(self, env, state, num_collects: int):
         return train_chunk(self.trainer, env, state, num_collects)
 
-    def start(self, state, key: jax.Array, step: int) -> None:
+    def start(self, policy, key: jax.Array, step: int) -> None:
+        """Evaluate every seed's `policy` (a state's `policy()`) for the row at `step`."""
         self._done[step] = sharding.to_host(evaluate_seeds(self.trainer, self.eval_env,
-                                                           state.policy(), key))
+                                                           policy, key))
 
     def completed(self) -> dict[int, dict]:
         """The results that came in since the last call, by the step they evaluate."""
@@ -263,7 +265,7 @@ class EvaluationsAlongside(SeparateEvaluations):
             self.trainer, env, self.eval_env, state, self.in_flight, num_collects)
         return state, metrics
 
-    def start(self, state, key: jax.Array, step: int) -> None:
+    def start(self, policy, key: jax.Array, step: int) -> None:
         self._collect()
         free = [s for s in range(self.num_slots) if s not in self._started]
         if not free:  # the oldest runs to its end on its own (the others step with it)
@@ -271,7 +273,7 @@ class EvaluationsAlongside(SeparateEvaluations):
             self._finish(np.arange(self.num_slots) == oldest)
             free = [oldest]
         self.in_flight = _start_flights(self.eval_env, self.in_flight, np.int32(free[0]),
-                                        state.policy(), key)
+                                        policy, key)
         self._started[free[0]] = step
 
     def _collect(self) -> None:
@@ -436,10 +438,11 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     started = time.perf_counter()
     collects = int(sharding.to_host(state.collects).reshape(-1)[0])
     try:
-        for step, policy in list(evaluating.items()):  # a resume's, each on its own
-            results[step] = _evaluate_at(trainer, eval_env, policy, eval_key, step)
+        for step, policy in list(evaluating.items()):  # a resume's, keyed as before
+            evaluator.start(policy, jax.random.fold_in(eval_key, step), step)
             if signum := stopping.asked():  # its checkpoint still holds them all
                 raise stopping.Stopped(name, resumed_at, signum)
+        results.update(evaluator.completed())
         log_ready()
         while collects < schedule.total_collects:
             before = collects * schedule.steps_per_collect
@@ -456,8 +459,8 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             signum = 0 if last else stopping.asked()
             evaluated = last or Schedule._crossed(schedule.eval_every, before, step)
             if evaluated:
-                evaluator.start(state, jax.random.fold_in(eval_key, step), step)
                 evaluating[step] = state.policy()
+                evaluator.start(evaluating[step], jax.random.fold_in(eval_key, step), step)
             if last:  # every row logged before the stage ends
                 evaluator.flush()
             waiting.append((step, rows, evaluated))
@@ -502,7 +505,7 @@ def _unlogged_rows(ckpts: checkpoint.Checkpoints, step: int, policy_template,
                                                dict[int, Any]]:
     """The rows the checkpoint at `step` holds unlogged, past `logged_up_to` (a kill
     after the save may have logged some), and the policies their evaluations evaluate,
-    by step: run again on their own with the same keys, they give the same results."""
+    by step: started again with the same keys, they give the same results."""
     record = ckpts.restore_unlogged(step)
     if record is None:
         return [], {}

@@ -497,16 +497,24 @@ def test_a_resume_evaluates_again_the_rows_its_checkpoint_kept(tmp_path, monkeyp
     assert ckpts.latest_step() == 256
     assert ckpts.restore_unlogged(256)["evaluated"] == [128, 256]
     ckpts.close()
-    evaluated = []
-    original = loop.evaluate_seeds
+    evaluated, started = [], []
+    original, original_start = loop.evaluate_seeds, loop.EvaluationsAlongside.start
 
     def recording_evaluate(trainer, env, policy, key, batching=None):
         evaluated.append(jax.tree.leaves(policy)[0].shape[0])
         return original(trainer, env, policy, key, batching)
 
+    def recording_start(self, policy, key, step):
+        started.append(step)
+        original_start(self, policy, key, step)
+
     monkeypatch.setattr(loop, "evaluate_seeds", recording_evaluate)
+    monkeypatch.setattr(loop.EvaluationsAlongside, "start", recording_start)
     resumed = run(stopped, num_seeds=2, alongside=True)
-    assert evaluated == [2, 2]  # 128's and 256's, both seeds; the rest alongside
+    # 128's and 256's started again alongside training, before its own: no evaluation
+    # program of their own (one compilation fewer per resume on a GPU).
+    assert started == [128, 256, 384, 512]
+    assert evaluated == []
     assert read_rows(stopped) == read_rows(tmp_path / "through")
     assert resumed["evaluations"] == through["evaluations"]
 
@@ -551,6 +559,8 @@ def test_a_step_half_written_by_a_kill_is_logged_again_whole(tmp_path, monkeypat
 
 def test_a_signal_during_a_resumes_evaluations_stops_it_at_its_checkpoint(tmp_path,
                                                                           monkeypatch):
+    # Started alongside (a GPU's eval_mode=auto), resumed with evaluations on their own
+    # (a CPU's), which run each of the checkpoint's evaluations before training.
     run_killed_at_log(monkeypatch, 1, tmp_path / "stopped", num_seeds=2, alongside=True)
     original = loop.evaluate_seeds
 
@@ -561,7 +571,7 @@ def test_a_signal_during_a_resumes_evaluations_stops_it_at_its_checkpoint(tmp_pa
 
     monkeypatch.setattr(loop, "evaluate_seeds", evaluate_then_signal)
     with stopping.requests(), pytest.raises(stopping.Stopped) as stop:
-        run(tmp_path / "stopped", num_seeds=2, alongside=True)
+        run(tmp_path / "stopped", num_seeds=2)
     assert stop.value.env_steps == 256  # after the first of its two evaluations
     monkeypatch.setattr(loop, "evaluate_seeds", original)
     assert read_rows(tmp_path / "stopped") == []
@@ -577,10 +587,10 @@ def test_evaluator_alongside_waits_for_episodes_and_frees_a_slot_when_all_are_bu
     keys, eval_key = loop.keys_for_seeds(0, 2)
     first = loop.init_seeds(ppo, ENV, keys)
     alongside = loop.EvaluationsAlongside(ppo, EVAL_ENV, first.policy(), num_slots=1)
-    alongside.start(first, jax.random.fold_in(eval_key, 1), 1)
+    alongside.start(first.policy(), jax.random.fold_in(eval_key, 1), 1)
     second, _ = alongside.train(ENV, first, 1)  # 8 of the episode's 20 steps
     assert alongside.completed() == {} and alongside.in_progress
-    alongside.start(second, jax.random.fold_in(eval_key, 2), 2)  # the first runs to its end
+    alongside.start(second.policy(), jax.random.fold_in(eval_key, 2), 2)  # the first runs to its end
     alongside.flush()
     got = alongside.completed()
     assert sorted(got) == [1, 2] and not alongside.in_progress
