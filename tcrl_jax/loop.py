@@ -8,8 +8,8 @@ metrics row per seed, evaluates when due, and checkpoints when due. Evaluations
 alongside training (`EvaluationsAlongside`) come in calls after their step: a row
 waits for its evaluation. A due checkpoint waits for nothing: it keeps the rows not
 logged yet with the policies their evaluations evaluate, which a resume starts again
-(same keys, same results) as the stage starts its own, so that alongside training
-they cost no program of their own. A stage folder
+(same keys, same results) as the stage starts its own: alongside training, in slots
+of their own, so that they cost no program of their own. A stage folder
 with a `summary.json` is finished; one with checkpoints resumes from the latest,
 dropping metrics rows logged after it, so a resumed run writes what an
 uninterrupted one would. A stop asked for by a signal (`stopping.py`) ends the stage
@@ -416,8 +416,10 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
         last_return[:] = [r["episode_return"] for r in latest]
         wall_before = float(latest[-1].get(WALL_KEY, 0.0))
     if schedule.eval_alongside:
+        # A slot more for each evaluation a resume starts again: they all start at once,
+        # where the slots count those started one by one during an episode.
         evaluator = EvaluationsAlongside(trainer, eval_env, state.policy(), evaluation_slots(
-            schedule, envs_per_agent(env), env_episode_length(eval_env)))
+            schedule, envs_per_agent(env), env_episode_length(eval_env)) + len(evaluating))
     else:
         evaluator = SeparateEvaluations(trainer, eval_env)
 

@@ -26,10 +26,10 @@ def meta(num_seeds=1, hidden=(16, 16), robot="point"):
 
 
 def run(stage_dir, num_seeds=1, seed=0, policy=None, eval_every=128, env_state=True,
-        alongside=False, checkpoint_every=128):
+        alongside=False, checkpoint_every=128, collects_per_call=2):
     ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
-    schedule = loop.Schedule(CONFIG.num_collects, 2, CONFIG.steps_per_collect, eval_every,
-                             checkpoint_every, env_state, alongside)
+    schedule = loop.Schedule(CONFIG.num_collects, collects_per_call, CONFIG.steps_per_collect,
+                             eval_every, checkpoint_every, env_state, alongside)
     keys, eval_key = loop.keys_for_seeds(seed, num_seeds)
     return loop.run_stage(stage_dir, "test", ppo, ENV, EVAL_ENV, schedule, meta(num_seeds),
                           keys, eval_key, policy)
@@ -516,6 +516,34 @@ def test_a_resume_evaluates_again_the_rows_its_checkpoint_kept(tmp_path, monkeyp
     assert started == [128, 256, 384, 512]
     assert evaluated == []
     assert read_rows(stopped) == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
+
+
+def test_a_resume_gives_the_evaluations_it_starts_again_slots_of_their_own(tmp_path,
+                                                                          monkeypatch):
+    """Started again at once, they would fill the slots sized for evaluations started one
+    by one, and a due evaluation would run the oldest to its end on its own (a program of
+    its own, `_finish`), which an uninterrupted run does only at its end."""
+    settings = dict(num_seeds=2, alongside=True, eval_every=64, collects_per_call=1)
+    through = run(tmp_path / "through", **settings)
+    # Killed as 128's row is logged (at 320): the checkpoint at 256 holds the evaluations
+    # of 128, 192 and 256, in flight; 4 slots, as 20 steps of 8 envs span 2.5 calls.
+    run_killed_at_log(monkeypatch, 2, tmp_path / "stopped", **settings)
+    ckpts = checkpoint.Checkpoints(tmp_path / "stopped", meta(2))
+    assert ckpts.latest_step() == 256
+    assert ckpts.restore_unlogged(256)["evaluated"] == [128, 192, 256]
+    ckpts.close()
+    finished = []
+    original = loop.EvaluationsAlongside._finish
+
+    def recording_finish(self, slots):
+        finished.append(bool(np.all(slots)))
+        original(self, slots)
+
+    monkeypatch.setattr(loop.EvaluationsAlongside, "_finish", recording_finish)
+    resumed = run(tmp_path / "stopped", **settings)
+    assert finished == [True]  # the stage's end alone
+    assert read_rows(tmp_path / "stopped") == read_rows(tmp_path / "through")
     assert resumed["evaluations"] == through["evaluations"]
 
 
