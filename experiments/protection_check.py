@@ -293,9 +293,10 @@ def main() -> None:
          f"{tag}: policies as they are, per domain group")
     for group, by_policy in result.items():
         ratio = tcrl_over_ppo(by_policy)
+        shown = "n/a (PPO <= 0)" if ratio is None else f"{ratio:.2f}"
         print(f"{group:>22} ({by_policy['num_domains']:>2} domains): PPO "
               f"{by_policy['ppo']['deterministic']:8.1f}  TCRL {by_policy['tcrl']['deterministic']:8.1f}"
-              f"  TCRL/PPO {'n/a (PPO <= 0)' if ratio is None else f'{ratio:.2f}'}")
+              f"  TCRL/PPO {shown}")
     print(f"# wrote {path}")
 
 

@@ -440,7 +440,7 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     started = time.perf_counter()
     collects = int(sharding.to_host(state.collects).reshape(-1)[0])
     try:
-        for step, policy in list(evaluating.items()):  # a resume's, keyed as before
+        for step, policy in evaluating.items():  # a resume's, keyed as before
             evaluator.start(policy, jax.random.fold_in(eval_key, step), step)
             if signum := stopping.asked():  # its checkpoint still holds them all
                 raise stopping.Stopped(name, resumed_at, signum)

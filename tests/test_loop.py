@@ -618,7 +618,8 @@ def test_evaluator_alongside_waits_for_episodes_and_frees_a_slot_when_all_are_bu
     alongside.start(first.policy(), jax.random.fold_in(eval_key, 1), 1)
     second, _ = alongside.train(ENV, first, 1)  # 8 of the episode's 20 steps
     assert alongside.completed() == {} and alongside.in_progress
-    alongside.start(second.policy(), jax.random.fold_in(eval_key, 2), 2)  # the first runs to its end
+    # The first runs to its end.
+    alongside.start(second.policy(), jax.random.fold_in(eval_key, 2), 2)
     alongside.flush()
     got = alongside.completed()
     assert sorted(got) == [1, 2] and not alongside.in_progress
