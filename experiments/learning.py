@@ -14,7 +14,8 @@
   brax has the same knob (`brax_settings`), and brax's constant reward factor from
   `--brax-reward-scaling` (ours scales rewards by a running statistic instead); a seed
   already in the results file is not run again, so a call stopped at its limit keeps
-  the seeds it finished.
+  the seeds it finished; a seed cannot stop midway, so one starts only where the
+  longest finished so far fits in what is left of `--budget-s` (`brax_seed_fits`).
 `--env-steps` is rounded up to whole collects between the `--evals` evaluations, so that
 both run the same steps (`equal_budget`). Both are evaluated the same way at the end:
 `evaluation.evaluate` (one episode in each of 2 x eval_episodes environments of the
@@ -205,6 +206,14 @@ def brax_seeds_to_run(finished: list[dict], seeds: int, per_call: int) -> list[i
     return left[:per_call] if per_call else left
 
 
+def brax_seed_fits(finished: list[dict], seconds_left: float) -> bool:
+    """Whether another brax seed should start with `seconds_left` of the call's budget: a
+    seed cannot stop midway, so one starts only where the longest seed finished so far
+    took no longer (the first whenever any time is left: nothing tells its length yet)."""
+    return seconds_left > 0 and (not finished
+                                 or max(run["wall_s"] for run in finished) <= seconds_left)
+
+
 def plot(result: dict, path: pathlib.Path) -> None:
     import matplotlib
 
@@ -276,7 +285,9 @@ def main() -> None:
     parser.add_argument("--evals", type=int, default=10)
     parser.add_argument("--parts", default=",".join(PARTS))
     parser.add_argument("--budget-s", type=float, default=540,
-                        help="the most seconds our run may take in this call")
+                        help="seconds this call may take: our run stops within them, and a "
+                             "brax seed starts only where the longest one so far fits in "
+                             "what is left")
     parser.add_argument("--brax-seeds-per-call", type=int, default=0,
                         help="run at most this many brax seeds in this call (0: all left)")
     parser.add_argument("--brax-reward-scaling", type=float, default=BRAX_REWARD_SCALING,
@@ -286,6 +297,7 @@ def main() -> None:
     parser.add_argument("--out", default=str(common.RESULTS))
     parser.add_argument("--tag", default=jax.default_backend())
     args = parser.parse_args()
+    call_start = time.perf_counter()
     parts = args.parts.split(",")
     unknown = sorted(set(parts) - set(PARTS))
     if (unknown or args.evals < 1 or args.seeds < 1 or args.brax_seeds_per_call < 0
@@ -334,6 +346,12 @@ def main() -> None:
     if "brax" in parts:
         brax = result["parts"].setdefault("brax", {"seeds": []})
         for seed in brax_seeds_to_run(brax["seeds"], args.seeds, args.brax_seeds_per_call):
+            seconds_left = args.budget_s - (time.perf_counter() - call_start)
+            if not brax_seed_fits(brax["seeds"], seconds_left):
+                longest = max((run["wall_s"] for run in brax["seeds"]), default=0.0)
+                print(f"# brax seed {seed} not started: {seconds_left:.0f} s of --budget-s "
+                      f"left, a seed took up to {longest:.0f} s; the next call runs it")
+                break
             brax["seeds"].append({**run_brax_seed(config, settings, seed, env_steps,
                                                   args.evals),
                                   "provenance": result["provenance"]})

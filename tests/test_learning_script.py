@@ -1,7 +1,9 @@
 """experiments/learning.py: brax's PPO is given our batch and update settings."""
 
+import json
 import pathlib
 import sys
+import types
 
 import pytest
 
@@ -88,6 +90,14 @@ def test_brax_seeds_left_are_run_at_most_per_call():
     assert learning.brax_seeds_to_run([{"seed": s} for s in range(3)], 3, 2) == []
 
 
+def test_a_brax_seed_starts_only_where_the_longest_so_far_fits_in_the_budget_left():
+    assert learning.brax_seed_fits([], 1.0)
+    assert not learning.brax_seed_fits([], 0.0)
+    finished = [{"seed": 0, "wall_s": 475.0}, {"seed": 1, "wall_s": 300.0}]
+    assert learning.brax_seed_fits(finished, 475.0)
+    assert not learning.brax_seed_fits(finished, 474.0)
+
+
 @pytest.mark.parametrize("flag, value", [("--brax-reward-scaling", "0"),
                                          ("--brax-reward-scaling", "nan"),
                                          ("--brax-reward-scaling", "inf"),
@@ -97,3 +107,28 @@ def test_bad_arguments_are_refused_before_anything_runs(monkeypatch, tmp_path, f
     with pytest.raises(SystemExit, match=f"{flag}={value}"):
         learning.main()
     assert not any(tmp_path.iterdir())
+
+
+def test_a_call_starts_no_brax_seed_its_budget_cannot_hold(monkeypatch, tmp_path):
+    clock = {"now": 0.0}
+    ran = []
+
+    def fake_seed(config, settings, seed, env_steps, evals):
+        ran.append(seed)
+        clock["now"] += 400.0  # each seed takes 400 s of the call
+        final = {"eval_return_deterministic": 1.0, "eval_return_stochastic": 1.0}
+        return {"seed": seed, "wall_s": 400.0, "final": final, "curve": [], "env_steps": 0}
+
+    monkeypatch.setattr(learning, "time",
+                        types.SimpleNamespace(perf_counter=lambda: clock["now"]))
+    monkeypatch.setattr(learning, "run_brax_seed", fake_seed)
+    monkeypatch.setattr(learning, "plot", lambda result, path: None)
+    monkeypatch.setattr(sys, "argv", ["learning.py", "--parts", "brax", "--preset", "smoke",
+                                      "--seeds", "3", "--budget-s", "700",
+                                      "--out", str(tmp_path), "--tag", "t"])
+    learning.main()
+    assert ran == [0]  # 300 s left after seed 0: seed 1 would overrun the call
+    learning.main()  # the next call runs the next seed, then stops again
+    assert ran == [0, 1]
+    result = json.loads((tmp_path / "learning_hopper_t.json").read_text())
+    assert [run["seed"] for run in result["parts"]["brax"]["seeds"]] == [0, 1]
