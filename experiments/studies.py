@@ -13,6 +13,8 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - table5: T_threshold at 0.8 and 1.2 times its default;
 - table6: η at 1e-5 and 5e-5; table7: λ at 1e-2 and 1e-4;
 - f5: walker2d, inverted_double_pendulum and humanoid (Appendix F.5);
+- table1_fast: Table 1 at preset=fast on the three robots, with the mean ratios (the
+  finished runs of experiments/carry; the GPU's budget, not the paper's);
 - tables_halfcheetah_fast: Tables 3-7's variants at preset=fast, each sharing the
   stages it can with table1_halfcheetah_fast (restore it with --unpack-dir
   experiments/carry): the paper's tables at a GPU's budget, not the paper's;
@@ -90,6 +92,8 @@ class Study:
     # The run whose stages the variants share (see shared_stages); set below to the
     # default halfcheetah run for the paper's tables.
     reference: Run | None = None
+    # One run per robot: `table` gives the mean ratios over them and Table 1's goals.
+    mean_over_robots: bool = False
 
 
 def perturbation_overrides(divisor: float) -> tuple[str, ...]:
@@ -214,7 +218,7 @@ def _per_group_no_bonus(label: str, *overrides: str) -> Run:
 
 _THRESHOLD = RandomizationConfig().threshold_fraction
 STUDIES = {
-    "table1": Study("Table 1: transfer on three robots", TABLE1),
+    "table1": Study("Table 1: transfer on three robots", TABLE1, mean_over_robots=True),
     "table3": Study("Table 3: ablations (halfcheetah)", (
         _cheetah("table3_no_filter", ("randomization.filter=false",),
                  tcrl_unauthorized=1918, tcrl_authorized=3098),
@@ -524,6 +528,13 @@ STUDIES["tables_halfcheetah_fast"] = Study(
                      for table in ("table3", "table4", "table5", "table6", "table7")
                      for run in STUDIES[table].runs if run.name != CHEETAH.name)),
     reference=CHEETAH_FAST)
+# Table 1 at the GPU preset on the three robots (their finished runs, experiments/carry/),
+# beside the paper's numbers: not the paper's budget.
+STUDIES["table1_fast"] = Study(
+    "Table 1 at preset=fast: transfer on three robots (not the paper's budget)",
+    (CHEETAH_FAST, dataclasses.replace(HOPPER_FAST, paper=TABLE1[1].paper),
+     Run("table1_ant_fast", "ant", CHEETAH_FAST.overrides, TABLE1[2].paper)),
+    reference=CHEETAH_FAST, mean_over_robots=True)
 STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
            for name, study in STUDIES.items()}
 
@@ -670,15 +681,16 @@ def ran_with(raw: dict) -> dict:
 
 
 def table(study_name: str, results: pathlib.Path) -> dict:
-    """The study's rows (ours and the paper's), and, for Table 1, the mean ratios and
-    the issue's goals; writes results/study_<name>.json and .md."""
+    """The study's rows (ours and the paper's), and, for a study of one run per robot
+    (Table 1), the mean ratios and the issue's goals; writes results/study_<name>.json
+    and .md."""
     study = STUDIES[study_name]
     rows = [{"run": run.name, "env": run.env, "overrides": list(run.overrides),
              "paper": run.paper, "ours": ours(run, results)} for run in study.runs]
     out: dict = {"study": study_name, "title": study.title, "rows": rows,
                  "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     measured = [r["ours"] for r in rows if r["ours"] is not None]
-    if study_name == "table1" and len(measured) == len(rows):
+    if study.mean_over_robots and len(measured) == len(rows):
         mean = {k: sum(m[k] for m in measured) / len(measured)
                 for k in ("tcrl_authorized_ratio", "tcrl_unauthorized_ratio",
                           "source_tcrl_over_ppo")}

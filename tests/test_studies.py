@@ -24,7 +24,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11 + 1
 
 
 def test_halved_perturbation_halves_each_range():
@@ -70,6 +70,20 @@ def test_table1_means_and_goals_from_hand_values(tmp_path):
         "tcrl_unauthorized"] == 80
 
 
+def test_the_fast_table1_means_its_three_robots_beside_the_papers(tmp_path):
+    scratch = {"authorized": 100.0, "unauthorized": 300.0}  # PPO_Random 200
+    for name, unauth in (("table1_halfcheetah_fast", 180), ("table1_hopper_fast", 200),
+                         ("table1_ant_fast", 220)):
+        _report(tmp_path, name, 250, unauth, scratch, {"ppo": 100, "tcrl": 80})
+    result = studies.table("table1_fast", tmp_path)
+    assert [row["env"] for row in result["rows"]] == ["halfcheetah", "hopper", "ant"]
+    assert result["mean"]["ours"]["tcrl_unauthorized_ratio"] == pytest.approx(1.0)
+    assert result["goals"] == {"authorized_ratio_at_least_paper": True,
+                               "unauthorized_ratio_at_most_paper": False,
+                               "source_within_5_percent_of_ppo": False}
+    assert "100.00 % / 49.98 %" in (tmp_path / "study_table1_fast.md").read_text()  # hopper
+
+
 def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
     runs = {run.name: run for study in studies.STUDIES.values() for run in study.runs}
     two, three = ("source", "authorized"), ("source", "authorized", "randomization")
@@ -91,8 +105,9 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
     # A study with its own reference: the overrides it shares with it are not its own.
     readings = ("readings_hopper_fast", "readings_idp_cpu", "readings_hopper_cpu")
     fast = studies.STUDIES["tables_halfcheetah_fast"]
+    own = (*readings, "tables_halfcheetah_fast", "table1_fast")
     assert all(studies.STUDIES[name].reference == studies.CHEETAH
-               for name in studies.STUDIES if name not in (*readings, "tables_halfcheetah_fast"))
+               for name in studies.STUDIES if name not in own)
     # The paper tables at preset=fast share with the fast reference what the paper
     # preset's share with theirs.
     assert fast.reference == fast.runs[0] == studies.CHEETAH_FAST
