@@ -585,6 +585,34 @@ def test_a_step_half_written_by_a_kill_is_logged_again_whole(tmp_path, monkeypat
     assert resumed["evaluations"] == through["evaluations"]
 
 
+def test_a_signal_while_a_resumes_evaluations_run_alongside_keeps_them_for_the_next(
+        tmp_path, monkeypatch):
+    """The evaluations a resume starts again alongside training, still in flight at a
+    stop, go into the stop's checkpoint with the step's own: the next resume logs all."""
+    through = run(tmp_path / "through", num_seeds=2, alongside=True)
+    run_killed_at_log(monkeypatch, 1, tmp_path / "stopped", num_seeds=2, alongside=True)
+    original_update = logging.Progress.update
+
+    def update_then_signal(self, step, episode_return):
+        original_update(self, step, episode_return)
+        if step == 384:  # the first chunk after the resume from 256
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(logging.Progress, "update", update_then_signal)
+    with stopping.requests(), pytest.raises(stopping.Stopped) as stop:
+        run(tmp_path / "stopped", num_seeds=2, alongside=True)
+    monkeypatch.setattr(logging.Progress, "update", original_update)
+    assert stop.value.env_steps == 384
+    assert read_rows(tmp_path / "stopped") == []
+    ckpts = checkpoint.Checkpoints(tmp_path / "stopped", meta(2))
+    assert ckpts.latest_step() == 384
+    assert ckpts.restore_unlogged(384)["evaluated"] == [128, 256, 384]
+    ckpts.close()
+    resumed = run(tmp_path / "stopped", num_seeds=2, alongside=True)
+    assert read_rows(tmp_path / "stopped") == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
+
+
 def test_a_signal_during_a_resumes_evaluations_stops_it_at_its_checkpoint(tmp_path,
                                                                           monkeypatch):
     # Started alongside (a GPU's eval_mode=auto), resumed with evaluations on their own
