@@ -33,7 +33,6 @@ import common  # noqa: E402
 from tcrl_jax import checkpoint, pipeline  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.agents.ppo import PPO  # noqa: E402
-from tcrl_jax.envs import batched  # noqa: E402
 from tcrl_jax.evaluation import first_episodes  # noqa: E402
 from tcrl_jax.tcrl.terms import gaussian_kl  # noqa: E402
 from tcrl_jax.tcrl.trainer import AuthorizedData, authorized_data  # noqa: E402
@@ -60,8 +59,7 @@ def by_bin(values: np.ndarray, steps: np.ndarray, edges: list[int]) -> list[floa
 
 def measure(run_dir: pathlib.Path, edges: list[int]) -> dict:
     config = config_lib.load_run_config(str(run_dir))
-    env = batched.make_env([config.authorized_domain()], config.env.num_source_envs,
-                           config.env.episode_length)
+    env = config.env.make([config.authorized_domain()], config.env.num_source_envs)
     meta = config.checkpoint_meta("ppo")
     ppo = PPO(config.ppo, meta.observation_size, meta.action_size, env.num_envs)
     pi_auth = jax.tree.map(lambda x: x[0], checkpoint.load_policy(

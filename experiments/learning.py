@@ -10,7 +10,8 @@
   `--budget-s` and resumes from its checkpoint at the next call
   (experiments/runs/learning_<env>_<tag>/, git-ignored).
 - brax: `brax.training.agents.ppo.train`, one seed after another, on the same robot,
-  number of environments and env steps, with our configuration's settings wherever
+  solver setting (`env.line_search_iterations`), number of environments and env steps,
+  with our configuration's settings wherever
   brax has the same knob (`brax_settings`), and brax's constant reward factor from
   `--brax-reward-scaling` (ours scales rewards by a running statistic instead); a seed
   already in the results file is not run again, so a call stopped at its limit keeps
@@ -31,6 +32,7 @@ it goes, so that our run's child process gets the GPU's memory (pipeline_run.CHI
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import functools
 import json
@@ -49,7 +51,7 @@ import pipeline_run  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax import checkpoint, evaluation, loop  # noqa: E402
 from tcrl_jax.agents.ppo import PPO, PPOConfig  # noqa: E402
-from tcrl_jax.envs import batched, registry  # noqa: E402
+from tcrl_jax.envs import registry  # noqa: E402
 
 PARTS = ("ours", "brax")
 
@@ -116,8 +118,7 @@ def final_evaluation(config: config_lib.Config, act, policies: list) -> list[dic
     """`evaluation.evaluate` of each of `policies` on the source domain, with one key
     for every run; `act(policy, deterministic)` is its `(obs, key) -> action`. One
     compilation: the policy is an argument of the jitted evaluation."""
-    env = batched.make_env([config.source_domain()], 2 * config.eval_episodes,
-                           config.env.episode_length)
+    env = config.env.make([config.source_domain()], 2 * config.eval_episodes)
     evaluate = jax.jit(lambda e, p, k: evaluation.evaluate(e, act(p, True), act(p, False), k))
     found = [evaluate(env, policy, jax.random.key(12345)) for policy in policies]
     return [{key: float(f[key]) for key in evaluation.EVAL_KEYS} for f in found]
@@ -181,8 +182,11 @@ def run_brax_seed(config: config_lib.Config, settings: dict, seed: int, env_step
                                  policy_hidden_layer_sizes=tuple(config.ppo.hidden),
                                  value_hidden_layer_sizes=tuple(config.ppo.hidden),
                                  activation=nn.tanh)
+    environment = copy.copy(registry.make_brax_env(config.env.name))  # the cached one stays
+    environment.sys = registry.with_line_search(environment.sys,
+                                                config.env.line_search_iterations)
     make_policy, params, _ = brax_ppo.train(
-        environment=registry.make_brax_env(config.env.name), num_timesteps=env_steps,
+        environment=environment, num_timesteps=env_steps,
         episode_length=config.env.episode_length or
         registry.get_robot(config.env.name).episode_length,
         num_evals=evals + 1, num_eval_envs=config.eval_episodes, deterministic_eval=True,

@@ -39,7 +39,6 @@ import common  # noqa: E402
 from tcrl_jax import loop, pipeline, randomization, sharding  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax.agents.ppo import PPO  # noqa: E402
-from tcrl_jax.envs import batched  # noqa: E402
 from tcrl_jax.envs import domains as domains_lib  # noqa: E402
 from tcrl_jax.transfer import TARGETS, evaluation_indices, target_domains  # noqa: E402
 from tcrl_jax.transfer import TRAINED_STAGE as POLICIES  # noqa: E402
@@ -80,7 +79,7 @@ def evaluate_groups(config: config_lib.Config, run_dir: pathlib.Path, per_group:
     """Per group and policy: deterministic and sampling returns, per seed and per domain."""
     groups = {name: found[:per_group] for name, found in domain_groups(config, run_dir).items()}
     every = [d for found in groups.values() for d in found]
-    env = batched.make_env(every, 1, config.env.episode_length)
+    env = config.env.make(every, 1)
     meta = config.checkpoint_meta("ppo")
     ppo = PPO(config.ppo, meta.observation_size, meta.action_size, config.env.num_source_envs)
     loaded = trained_policies(config, run_dir, ppo)

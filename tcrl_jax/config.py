@@ -34,6 +34,29 @@ class EnvConfig:
     num_unauthorized_domains: int = 8
     envs_per_domain: int = 4
     episode_length: int = 1000
+    # The MJX solver's line-search iterations (`opt.ls_iterations`, one value for every
+    # domain); 0 keeps the robot's brax environment's own (50 on halfcheetah, hopper,
+    # walker2d and inverted_double_pendulum, 4 on ant and humanoid). MJX runs the line
+    # search as a scan of this many steps whatever a search needs, and under vmap each
+    # step costs, so fewer are faster; the physics changes only where a search needs more
+    # (experiments/solver_cost.py measures both).
+    line_search_iterations: int = 0
+
+    def make(self, domains: Sequence[domains_lib.Domain], envs_per_domain: Sequence[int] | int):
+        """Environments of these settings over `domains`, `envs_per_domain` of each."""
+        from tcrl_jax.envs import batched  # builds models: only when environments are made
+
+        return batched.make_env(domains, envs_per_domain, self.episode_length,
+                                self.line_search_iterations)
+
+    def make_mixed(self, source: domains_lib.Domain,
+                   unauthorized: Sequence[domains_lib.Domain]):
+        """The collection batch of Algorithm 2 (`batched.make_mixed_env`) of these settings."""
+        from tcrl_jax.envs import batched
+
+        return batched.make_mixed_env(source, unauthorized, self.num_source_envs,
+                                      self.envs_per_domain, self.episode_length,
+                                      self.line_search_iterations)
 
 
 @dataclasses.dataclass
@@ -288,6 +311,9 @@ class Config:
         for key in ("num_source_envs", "envs_per_domain", "episode_length"):
             if getattr(self.env, key) < 1:
                 raise ConfigError(f"env.{key}={getattr(self.env, key)} must be >= 1")
+        if self.env.line_search_iterations < 0:
+            raise ConfigError(f"env.line_search_iterations={self.env.line_search_iterations} "
+                              "must be >= 1, or 0 for the robot's environment's own")
         if self.stage and not self.resume:
             raise ConfigError(f"stage={self.stage} runs one stage of an existing run: give "
                               "resume=<run folder> too")
@@ -339,7 +365,7 @@ class Config:
         if self.algo != "tcrl":
             raise ConfigError(f"env=maze runs the whole DQN pipeline (algo=tcrl), not "
                               f"algo={self.algo}")
-        for key in ("init_from", "domains.unauthorized", "stage"):
+        for key in ("init_from", "domains.unauthorized", "stage", "env.line_search_iterations"):
             section, _, name = key.rpartition(".")
             if getattr(getattr(self, section) if section else self, name):
                 raise ConfigError(f"{key} is for the MuJoCo robots; env=maze does not take it")

@@ -84,13 +84,13 @@ def _schedule(config: config_lib.Config, ppo_config: PPOConfig,
 
 
 def _eval_env(config: config_lib.Config, domain) -> batched.BatchedEnv:
-    return batched.make_env([domain], 2 * config.eval_episodes, config.env.episode_length)
+    return config.env.make([domain], 2 * config.eval_episodes)
 
 
 def run_source_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     """PPO on `env.num_source_envs` environments of the source domain."""
     source = config.source_domain()
-    env = batched.make_env([source], config.env.num_source_envs, config.env.episode_length)
+    env = config.env.make([source], config.env.num_source_envs)
     ppo = PPO(config.ppo, env.observation_size, env.action_size, env.num_envs)
     keys, eval_key = loop.keys_for_seeds(config.seed, config.seeds)
     return loop.run_stage(run_dir / "source", "source", ppo, env, _eval_env(config, source),
@@ -107,7 +107,7 @@ def run_authorized_stage(config: config_lib.Config, run_dir: pathlib.Path) -> di
     `authorized_dataset_size` states visited by π_auth (sampling) on that domain, drawn
     from a rollout of `Config.authorized_rollout_steps` (`draw_authorized_states`)."""
     authorized = config.authorized_domain()
-    env = batched.make_env([authorized], config.env.num_source_envs, config.env.episode_length)
+    env = config.env.make([authorized], config.env.num_source_envs)
     ppo_config = dataclasses.replace(config.ppo, total_env_steps=config.authorized_env_steps)
     ppo = PPO(ppo_config, env.observation_size, env.action_size, env.num_envs)
     stage_dir = run_dir / "authorized"
@@ -190,7 +190,7 @@ def tcrl_eval_env(config: config_lib.Config, source, unauthorized: list
     episodes, count = config.eval_episodes, len(unauthorized)
     unauthorized_episodes = -(-episodes // count) * count
     index = evaluation_indices((0, 1, episodes), (1, count, unauthorized_episodes))
-    env = batched.make_env([source, *unauthorized], 1, config.env.episode_length)
+    env = config.env.make([source, *unauthorized], 1)
     return (env.replace(domain_index=jax.numpy.asarray(index, np.int32)),
             {"source": episodes, "unauthorized": unauthorized_episodes})
 
@@ -213,8 +213,7 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
     many iterations as the source stage (twice its env steps)."""
     stage_dir = run_dir / "tcrl"
     source, unauthorized = config.source_domain(), unauthorized_domains(config, stage_dir)
-    env = batched.make_mixed_env(source, unauthorized, config.env.num_source_envs,
-                                 config.env.envs_per_domain, config.env.episode_length)
+    env = config.env.make_mixed(source, unauthorized)
     ppo_config = dataclasses.replace(config.ppo,
                                      steps_per_collect=2 * config.ppo.steps_per_collect,
                                      total_env_steps=2 * config.ppo.total_env_steps)

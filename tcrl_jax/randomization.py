@@ -30,7 +30,6 @@ import numpy as np
 from tcrl_jax import checkpoint, loop, sharding
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
-from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.logging import record_or_reuse_json, write_json
 
@@ -99,8 +98,8 @@ def sweep(config: config_lib.Config, stage_dir: pathlib.Path, candidates, polici
     the fine-tune (step 0 of the screening curves, kept in `stage_dir`/
     `loop.START_RETURNS`) and the stage summary (with its evaluations)."""
     per_candidate = config.env.num_source_envs
-    env = batched.make_env(candidates, per_candidate, config.env.episode_length)
-    eval_env = batched.make_env(candidates, 2 * config.eval_episodes, config.env.episode_length)
+    env = config.env.make(candidates, per_candidate)
+    eval_env = config.env.make(candidates, 2 * config.eval_episodes)
     budget = threshold_steps(config)
     ppo_config = dataclasses.replace(config.ppo, total_env_steps=budget)
     ppo = PPO(ppo_config, env.observation_size, env.action_size, per_candidate)

@@ -27,7 +27,6 @@ import numpy as np
 from tcrl_jax import checkpoint, loop, randomization
 from tcrl_jax import config as config_lib
 from tcrl_jax.agents.ppo import PPO
-from tcrl_jax.envs import batched
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.logging import record_or_reuse_json
 
@@ -66,7 +65,7 @@ def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, 
     g's environments cycle through its domains; evaluation cycles through the first
     `transfer.eval_domains` of them in each half (deterministic, stochastic)."""
     every = [d for group in GROUPS for d in targets[group]]
-    env = batched.make_env(every, 1, config.env.episode_length)
+    env = config.env.make(every, 1)
     first = {"authorized": 0, "unauthorized": len(targets["authorized"])}
     train, evaluate = {}, {}
     for group in GROUPS:

@@ -9,13 +9,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tcrl_jax.envs import batched, physics
+from tcrl_jax.envs import batched, physics, registry
 from tcrl_jax.envs.domains import Domain
 
 DOMAINS = [Domain("hopper"), Domain.parse("hopper", "mass.torso=2.0"),
            Domain.parse("hopper", "size.thigh_geom=0.10"),
            Domain.parse("hopper", "friction.foot_geom=0.4,damping.leg_joint=1.3")]
 STEPS = 40
+# A line-search cap that none of the searches of these STEPS steps exceeds (measured over
+# longer runs of these robots: experiments/solver_cost.py).
+CAP_THAT_FITS = 12
 
 
 @jax.jit
@@ -74,8 +77,30 @@ def test_joined_environments_step_as_the_batch_of_all_their_domains(mixed_run):
         np.testing.assert_array_equal(got, expected)
     tiled = batched.make_env(DOMAINS[:2], 1).tiled(3)
     assert np.asarray(tiled.domain_index).tolist() == [0, 1] * 3
-    with pytest.raises(ValueError, match="episode lengths 10000 and 25"):
+    with pytest.raises(ValueError, match="episode_length 10000 and 25 cannot share"):
         env.joined(batched.make_env(DOMAINS[:1], 1, 25))
+    with pytest.raises(ValueError, match="line_search_iterations 0 and 8 cannot share"):
+        env.joined(batched.make_env(DOMAINS[:1], 1, env.episode_length, 8))
+
+
+def test_line_search_iterations_reach_the_solver_and_a_sufficient_cap_keeps_the_physics(
+        mixed_run):
+    """Hopper's brax environment runs 50 line-search steps, most of them no-ops: a cap
+    that every search of these steps fits in gives the same trajectory, and a cap of 1
+    another one (so the setting reaches MJX's solver), if only by rounding here."""
+    env, keys, actions, transitions = mixed_run
+    assert env.domain_model(0).opt.ls_iterations == 50
+    reached = {}
+    for cap in (1, CAP_THAT_FITS):
+        capped = batched.make_env(DOMAINS, 1, env.episode_length, line_search_iterations=cap)
+        assert capped.domain_model(2).opt.ls_iterations == cap
+        reached[cap] = np.asarray(run_fixed_actions(capped, keys, actions).next_obs)
+    assert registry.make_brax_env("hopper").sys.opt.ls_iterations == 50  # the cached env's
+    expected = np.asarray(transitions.next_obs)
+    np.testing.assert_array_equal(reached[CAP_THAT_FITS], expected)
+    assert not np.array_equal(reached[1], expected)
+    with pytest.raises(ValueError, match="line_search_iterations=-2 must be >= 1, or 0"):
+        batched.make_env(DOMAINS, 1, line_search_iterations=-2)
 
 
 def test_auto_reset_keeps_termination_truncation_and_returns():

@@ -63,6 +63,7 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
     (["resume="], "resume= is empty: give resume=<run folder>"),
     (["seed"], "expected key=value"),
     (["env.num_source_envs=0"], "num_source_envs=0 must be >= 1"),
+    (["env.line_search_iterations=-1"], "env.line_search_iterations=-1 must be >= 1, or 0"),
     (["domains.damping_scale=0.9"], "damping_scale=0.9 must be >= 1"),
     (["domains.size_delta=0.06"], "size_delta=0.06 makes .* non-positive"),
     (["domains.authorized=size.torso=0.1"], "unknown sized geom 'torso'"),

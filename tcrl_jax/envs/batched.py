@@ -71,6 +71,9 @@ class BatchedEnv:
     batch: physics.DomainBatch
     domain_index: jax.Array  # [num_envs] int32
     episode_length: int = struct.field(pytree_node=False)
+    # The solver's line-search iterations in every domain; 0: the brax environment's own
+    # (EnvConfig.line_search_iterations).
+    line_search_iterations: int = struct.field(pytree_node=False, default=0)
 
     @property
     def robot(self) -> str:
@@ -88,9 +91,14 @@ class BatchedEnv:
     def action_size(self) -> int:
         return registry.env_sizes(self.robot)[1]
 
+    def domain_model(self, domain):
+        """The model environment `domain` (an index, or a traced one) steps."""
+        return registry.with_line_search(self.batch.domain_model(domain),
+                                         self.line_search_iterations)
+
     def _run(self, method: str, domain, *args):
         env = registry.make_brax_env(self.robot)
-        with _using_model(env, self.batch.domain_model(domain)) as env_in_domain:
+        with _using_model(env, self.domain_model(domain)) as env_in_domain:
             return getattr(env_in_domain, method)(*args)
 
     def reset(self, key: jax.Array) -> EnvState:
@@ -157,13 +165,14 @@ class BatchedEnv:
     def joined(self, other: "BatchedEnv") -> "BatchedEnv":
         """This batch's environments, then `other`'s (one robot, one episode length),
         as one batch: one vmapped step advances both."""
-        if self.episode_length != other.episode_length:
-            raise ValueError(f"episode lengths {self.episode_length} and "
-                             f"{other.episode_length} cannot share a batch")
+        for field in ("episode_length", "line_search_iterations"):
+            if getattr(self, field) != getattr(other, field):
+                raise ValueError(f"{field} {getattr(self, field)} and {getattr(other, field)} "
+                                 "cannot share a batch")
         index = jnp.concatenate([self.domain_index,
                                  other.domain_index + self.batch.num_domains])
-        return BatchedEnv(physics.concat_batches(self.batch, other.batch), index,
-                          self.episode_length)
+        return self.replace(batch=physics.concat_batches(self.batch, other.batch),
+                            domain_index=index)
 
     def tiled(self, copies: int) -> "BatchedEnv":
         """These environments repeated `copies` times, in one batch."""
@@ -171,8 +180,10 @@ class BatchedEnv:
 
 
 def make_env(domains: Sequence[Domain], envs_per_domain: Sequence[int] | int = 1,
-             episode_length: int | None = None) -> BatchedEnv:
-    """Environments over `domains`, `envs_per_domain` of each (in order)."""
+             episode_length: int | None = None,
+             line_search_iterations: int = 0) -> BatchedEnv:
+    """Environments over `domains`, `envs_per_domain` of each (in order), whose solver
+    runs `line_search_iterations` line-search steps (0: the brax environment's own)."""
     counts = ([envs_per_domain] * len(domains) if isinstance(envs_per_domain, int)
               else list(envs_per_domain))
     if len(counts) != len(domains) or any(c < 1 for c in counts):
@@ -183,15 +194,18 @@ def make_env(domains: Sequence[Domain], envs_per_domain: Sequence[int] | int = 1
     length = episode_length or registry.get_robot(batch.robot).episode_length
     if length < 1:
         raise ValueError(f"episode_length={length} must be >= 1")
-    return BatchedEnv(batch, jnp.asarray(index), int(length))
+    if line_search_iterations < 0:
+        raise ValueError(f"line_search_iterations={line_search_iterations} must be >= 1, or 0 "
+                         "for the environment's own")
+    return BatchedEnv(batch, jnp.asarray(index), int(length), int(line_search_iterations))
 
 
 def make_mixed_env(source: Domain, unauthorized: Sequence[Domain], num_source_envs: int = 32,
-                   envs_per_unauthorized_domain: int = 4,
-                   episode_length: int | None = None) -> BatchedEnv:
+                   envs_per_unauthorized_domain: int = 4, episode_length: int | None = None,
+                   line_search_iterations: int = 0) -> BatchedEnv:
     """The paper's collection batch (D.3): `num_source_envs` source environments,
     then `envs_per_unauthorized_domain` environments of each unauthorized domain.
     Domain index 0 is the source."""
     return make_env([source, *unauthorized],
                     [num_source_envs] + [envs_per_unauthorized_domain] * len(unauthorized),
-                    episode_length)
+                    episode_length, line_search_iterations)

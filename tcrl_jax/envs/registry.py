@@ -96,6 +96,12 @@ def make_brax_env(name: str):
         return brax_envs.get_environment(get_robot(name).brax_name, backend="mjx")
 
 
+def with_line_search(model, iterations: int):
+    """`model` (a brax System / MJX model) whose solver runs `iterations` line-search
+    steps; 0: `model` as it is (EnvConfig.line_search_iterations)."""
+    return model.tree_replace({"opt.ls_iterations": iterations}) if iterations else model
+
+
 @functools.lru_cache(maxsize=None)
 def env_sizes(name: str) -> tuple[int, int]:
     """(observation size, action size) of robot `name`. The observation's shape
