@@ -21,6 +21,9 @@ from tcrl_jax.tcrl.trainer import TCRLConfig
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.envs import registry
 
+if typing.TYPE_CHECKING:  # batched builds models: imported where environments are made
+    from tcrl_jax.envs.batched import BatchedEnv
+
 
 class ConfigError(ValueError):
     """A configuration key or value that is not allowed."""
@@ -42,15 +45,16 @@ class EnvConfig:
     # (experiments/solver_cost.py measures both).
     line_search_iterations: int = 0
 
-    def make(self, domains: Sequence[domains_lib.Domain], envs_per_domain: Sequence[int] | int):
+    def make(self, domains: Sequence[domains_lib.Domain],
+             envs_per_domain: Sequence[int] | int) -> BatchedEnv:
         """Environments of these settings over `domains`, `envs_per_domain` of each."""
-        from tcrl_jax.envs import batched  # builds models: only when environments are made
+        from tcrl_jax.envs import batched
 
         return batched.make_env(domains, envs_per_domain, self.episode_length,
                                 self.line_search_iterations)
 
     def make_mixed(self, source: domains_lib.Domain,
-                   unauthorized: Sequence[domains_lib.Domain]):
+                   unauthorized: Sequence[domains_lib.Domain]) -> BatchedEnv:
         """The collection batch of Algorithm 2 (`batched.make_mixed_env`) of these settings."""
         from tcrl_jax.envs import batched
 

@@ -163,8 +163,8 @@ class BatchedEnv:
         return jax.lax.scan(step, state, step_keys)
 
     def joined(self, other: "BatchedEnv") -> "BatchedEnv":
-        """This batch's environments, then `other`'s (one robot, one episode length),
-        as one batch: one vmapped step advances both."""
+        """This batch's environments, then `other`'s (one robot, episode length and
+        solver setting), as one batch: one vmapped step advances both."""
         for field in ("episode_length", "line_search_iterations"):
             if getattr(self, field) != getattr(other, field):
                 raise ValueError(f"{field} {getattr(self, field)} and {getattr(other, field)} "
