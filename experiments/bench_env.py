@@ -34,15 +34,18 @@ def sample_domains(robot: str, count: int, key) -> list[domains.Domain]:
             for i in range(count)]
 
 
-def make(robot: str, num_envs: int, mixed: bool, key) -> batched.BatchedEnv:
+def make(robot: str, num_envs: int, mixed: bool, key,
+         line_search_iterations: int = 0) -> batched.BatchedEnv:
     source = domains.Domain(robot)
     if not mixed:
-        return batched.make_env([source], num_envs)
+        return batched.make_env([source], num_envs,
+                                line_search_iterations=line_search_iterations)
     num_domains = 8
     if num_envs % (2 * num_domains):
         raise SystemExit(f"--envs {num_envs}: must be a multiple of {2 * num_domains}")
     return batched.make_mixed_env(source, sample_domains(robot, num_domains, key),
-                                  num_envs // 2, num_envs // 2 // num_domains)
+                                  num_envs // 2, num_envs // 2 // num_domains,
+                                  line_search_iterations=line_search_iterations)
 
 
 def measure(env: batched.BatchedEnv, steps: int, repeats: int) -> dict:

@@ -39,11 +39,13 @@ from tcrl_jax.envs import batched, domains, registry  # noqa: E402
 
 
 def time_ours(robot: str, num_envs: int, config: PPOConfig, num_runs: int, collects: int,
-              calls: int, batching: str | None = None, env=None) -> dict:
+              calls: int, batching: str | None = None, env=None,
+              line_search_iterations: int = 0) -> dict:
     """`num_runs` PPO runs of `num_envs` environments each in one program; `env` (a
     `loop.PerSeed` with a leading axis of `num_runs`) gives each run its own domains,
-    by default they all share the source domain."""
-    env = env or batched.make_env([domains.Domain(robot)], num_envs)
+    by default they all share the source domain (with `line_search_iterations`)."""
+    env = env or batched.make_env([domains.Domain(robot)], num_envs,
+                                  line_search_iterations=line_search_iterations)
     ppo = PPO(config, *registry.env_sizes(robot), num_envs)
     keys, _ = loop.keys_for_seeds(0, num_runs)
     start = time.perf_counter()
@@ -66,13 +68,14 @@ def time_ours(robot: str, num_envs: int, config: PPOConfig, num_runs: int, colle
             "value_loss_last": float(np.asarray(metrics["value_loss"]).mean())}
 
 
-def time_tcrl(robot: str, num_envs: int, config: PPOConfig, collects: int, calls: int) -> dict:
+def time_tcrl(robot: str, num_envs: int, config: PPOConfig, collects: int, calls: int,
+              line_search_iterations: int = 0) -> dict:
     """TCRL on `num_envs` environments: half source, half 8 sampled unauthorized
     domains; `config.steps_per_collect` counts both halves. D_auth: zeros (the cost
     does not depend on its values)."""
     from tcrl_jax.tcrl.trainer import TCRL, TCRLConfig
 
-    env = bench_env.make(robot, num_envs, True, jax.random.key(0))
+    env = bench_env.make(robot, num_envs, True, jax.random.key(0), line_search_iterations)
     half = num_envs // 2
     trainer = TCRL(config, TCRLConfig(), env.observation_size, env.action_size, half, half,
                    authorized_size=max(2048, config.minibatch_size))
@@ -111,13 +114,11 @@ def tcrl_fast_config(num_envs: int) -> PPOConfig:
                      minibatch_size=steps // 16, epochs=4)
 
 
-def time_brax(robot: str, num_envs: int) -> dict:
+def time_brax(robot: str, num_envs: int, line_search_iterations: int = 0) -> dict:
     from brax.training.agents.ppo import train as brax_ppo
 
-    from tcrl_jax.envs import registry
-
     common.patch_brax_for_new_jax()
-    env = registry.make_brax_env(robot)
+    env = registry.brax_env_with_line_search(robot, line_search_iterations)
     per_update = num_envs * 16
     records = []
     start = time.perf_counter()

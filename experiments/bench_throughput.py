@@ -2,7 +2,7 @@
 
     python experiments/bench_throughput.py [--env hopper] [--envs 64,1024,4096,16384]
         [--parts raw,ppo,tcrl,brax,vmapped,paper] [--brax-envs SIZES] [--runs 1,8,32,128]
-        [--calls 3]
+        [--calls 3] [--line-search-iterations 0]
         [--out experiments/results] [--tag gpu]
 
 Parts (each in its own process, sizes in increasing order, so that the device's
@@ -19,6 +19,8 @@ peak memory after a size is that size's peak):
 - paper: seconds per iteration at the paper's sizes: PPO on 32 envs x 64 steps,
   TCRL on 32 + 32 envs x 64 steps, and PPO on 64 envs x 64 steps (TCRL's env count
   and rollout length).
+Every part's environments, brax's too, run the solver with `--line-search-iterations`
+line-search steps (`env.line_search_iterations`; 0, the default: the environment's own).
 Writes bench_throughput_<env>_<tag>.json (after every part, so a call stopped at its
 limit keeps what finished) and a plot beside it.
 """
@@ -56,31 +58,37 @@ def peak_memory_bytes() -> int | None:
     return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
 
 
-def measure(part: str, robot: str, size: int, calls: int) -> dict:
-    """One measurement of `part` at `size` (environments, or runs for vmapped)."""
+def measure(part: str, robot: str, size: int, calls: int, line_search: int) -> dict:
+    """One measurement of `part` at `size` (environments, or runs for vmapped), with
+    `line_search` line-search steps (0: the environment's own)."""
     if part == "raw":
-        env = bench_env.make(robot, size, False, jax.random.key(0))
+        env = bench_env.make(robot, size, False, jax.random.key(0), line_search)
         return bench_env.measure(env, 100, calls)
     if part == "ppo":
-        return bench_ppo.time_ours(robot, size, bench_ppo.fast_config(size), 1, 2, calls)
+        return bench_ppo.time_ours(robot, size, bench_ppo.fast_config(size), 1, 2, calls,
+                                   line_search_iterations=line_search)
     if part == "tcrl":
-        return bench_ppo.time_tcrl(robot, size, bench_ppo.tcrl_fast_config(size), 2, calls)
+        return bench_ppo.time_tcrl(robot, size, bench_ppo.tcrl_fast_config(size), 2, calls,
+                                   line_search)
     if part == "brax":
-        return bench_ppo.time_brax(robot, size)
+        return bench_ppo.time_brax(robot, size, line_search)
     if part == "vmapped":
         candidates = bench_env.sample_domains(robot, size, jax.random.key(1))
-        env = loop.PerSeed.split(batched.make_env(candidates, 32), 32)
+        env = loop.PerSeed.split(batched.make_env(candidates, 32,
+                                                  line_search_iterations=line_search), 32)
         return bench_ppo.time_ours(robot, 32, PPOConfig(), size, 4, calls, env=env)
     raise ValueError(f"unknown part {part!r}")
 
 
-def measure_paper(robot: str, calls: int) -> dict:
+def measure_paper(robot: str, calls: int, line_search: int) -> dict:
     """Seconds per iteration of the paper-sized PPO and TCRL, and their ratios."""
     collects = 4
-    ppo = bench_ppo.time_ours(robot, 32, PPOConfig(), 1, collects, calls)
+    ppo = bench_ppo.time_ours(robot, 32, PPOConfig(), 1, collects, calls,
+                              line_search_iterations=line_search)
     ppo_64 = bench_ppo.time_ours(robot, 64, PPOConfig(steps_per_collect=4096), 1, collects,
-                                 calls)
-    tcrl = bench_ppo.time_tcrl(robot, 64, PPOConfig(steps_per_collect=4096), collects, calls)
+                                 calls, line_search_iterations=line_search)
+    tcrl = bench_ppo.time_tcrl(robot, 64, PPOConfig(steps_per_collect=4096), collects, calls,
+                               line_search)
     per_iteration = {name: float(np.median(r["call_s"])) / collects
                      for name, r in (("ppo_32_envs", ppo), ("ppo_64_envs", ppo_64),
                                      ("tcrl_32_plus_32_envs", tcrl))}
@@ -92,14 +100,15 @@ def measure_paper(robot: str, calls: int) -> dict:
             / per_iteration["ppo_64_envs"]}
 
 
-def worker(part: str, robot: str, sizes: list[int], calls: int, path: pathlib.Path) -> None:
+def worker(part: str, robot: str, sizes: list[int], calls: int, line_search: int,
+           path: pathlib.Path) -> None:
     """Measure `part` at each size in this process, rewriting `path` after each."""
     records = []
     if part == "paper":
         sizes = [0]
     for size in sizes:
-        record = measure_paper(robot, calls) if part == "paper" else \
-            measure(part, robot, size, calls)
+        record = measure_paper(robot, calls, line_search) if part == "paper" else \
+            measure(part, robot, size, calls, line_search)
         record["peak_memory_bytes"] = peak_memory_bytes()
         records.append(record)
         path.write_text(json.dumps(records))
@@ -170,6 +179,8 @@ def main() -> None:
     parser.add_argument("--brax-envs", default="", help="sizes for brax (default: --envs)")
     parser.add_argument("--runs", default="1,8,32,128")
     parser.add_argument("--calls", type=int, default=3)
+    parser.add_argument("--line-search-iterations", type=int, default=0,
+                        help="the solver's line-search steps (0: the environment's own)")
     parser.add_argument("--out", default=str(common.RESULTS))
     parser.add_argument("--tag", default=jax.default_backend())
     parser.add_argument("--worker", default="", help=argparse.SUPPRESS)
@@ -180,15 +191,20 @@ def main() -> None:
     if args.worker:
         sizes = {"vmapped": runs, "brax": [int(n) for n in args.brax_envs.split(",")]
                  if args.brax_envs else envs}.get(args.worker, envs)
-        worker(args.worker, args.env, sorted(sizes), args.calls, pathlib.Path(args.records))
+        worker(args.worker, args.env, sorted(sizes), args.calls, args.line_search_iterations,
+               pathlib.Path(args.records))
         return
     parts = args.parts.split(",")
     unknown = sorted(set(parts) - set(PARTS))
     if unknown:
         raise SystemExit(f"--parts: unknown {unknown}; allowed: {list(PARTS)}")
+    if args.line_search_iterations < 0:
+        raise SystemExit(f"--line-search-iterations {args.line_search_iterations}: must be "
+                         ">= 1, or 0 for the environment's own")
     out = pathlib.Path(args.out)
     name = f"bench_throughput_{args.env}_{args.tag}"
-    result = {"provenance": common.provenance(), "env": args.env, "parts": {}, "errors": {}}
+    result = {"provenance": common.provenance(), "env": args.env,
+              "line_search_iterations": args.line_search_iterations, "parts": {}, "errors": {}}
     for part in parts:
         with tempfile.NamedTemporaryFile(suffix=".json") as records:
             # A fresh process per part: its peak memory is its own, and a part that
@@ -196,7 +212,9 @@ def main() -> None:
             done = subprocess.run([sys.executable, __file__, "--worker", part, "--env", args.env,
                                    "--envs", args.envs, "--runs", args.runs,
                                    "--brax-envs", args.brax_envs,
-                                   "--calls", str(args.calls), "--records", records.name])
+                                   "--calls", str(args.calls),
+                                   "--line-search-iterations", str(args.line_search_iterations),
+                                   "--records", records.name])
             text = pathlib.Path(records.name).read_text()
         measured = json.loads(text) if text else []
         if part == "paper":

@@ -32,7 +32,6 @@ it goes, so that our run's child process gets the GPU's memory (pipeline_run.CHI
 from __future__ import annotations
 
 import argparse
-import copy
 import csv
 import functools
 import json
@@ -182,11 +181,10 @@ def run_brax_seed(config: config_lib.Config, settings: dict, seed: int, env_step
                                  policy_hidden_layer_sizes=tuple(config.ppo.hidden),
                                  value_hidden_layer_sizes=tuple(config.ppo.hidden),
                                  activation=nn.tanh)
-    environment = copy.copy(registry.make_brax_env(config.env.name))  # the cached one stays
-    environment.sys = registry.with_line_search(environment.sys,
-                                                config.env.line_search_iterations)
     make_policy, params, _ = brax_ppo.train(
-        environment=environment, num_timesteps=env_steps,
+        environment=registry.brax_env_with_line_search(config.env.name,
+                                                       config.env.line_search_iterations),
+        num_timesteps=env_steps,
         episode_length=config.env.episode_length or
         registry.get_robot(config.env.name).episode_length,
         num_evals=evals + 1, num_eval_envs=config.eval_episodes, deterministic_eval=True,

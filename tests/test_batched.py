@@ -101,6 +101,10 @@ def test_line_search_iterations_reach_the_solver_and_a_sufficient_cap_keeps_the_
     assert not np.array_equal(reached[1], expected)
     with pytest.raises(ValueError, match="line_search_iterations=-2 must be >= 1, or 0"):
         batched.make_env(DOMAINS, 1, line_search_iterations=-2)
+    # brax's own trainers get a copy with the cap; the cached environment stays.
+    assert registry.brax_env_with_line_search("hopper", 4).sys.opt.ls_iterations == 4
+    assert registry.brax_env_with_line_search("hopper", 0) is registry.make_brax_env("hopper")
+    assert registry.make_brax_env("hopper").sys.opt.ls_iterations == 50
 
 
 def test_auto_reset_keeps_termination_truncation_and_returns():

@@ -7,6 +7,7 @@ geoms, joints) is read from the compiled MuJoCo model.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 from typing import Mapping
@@ -100,6 +101,18 @@ def with_line_search(model, iterations: int):
     """`model` (a brax System / MJX model) whose solver runs `iterations` line-search
     steps; 0: `model` as it is (EnvConfig.line_search_iterations)."""
     return model.tree_replace({"opt.ls_iterations": iterations}) if iterations else model
+
+
+def brax_env_with_line_search(name: str, iterations: int):
+    """Robot `name`'s brax environment whose solver runs `iterations` line-search steps,
+    for brax's own trainers: the cached environment for 0, else a copy (the cached one,
+    whose model every domain batch starts from, stays as brax built it)."""
+    env = make_brax_env(name)
+    if not iterations:
+        return env
+    env = copy.copy(env)
+    env.sys = with_line_search(env.sys, iterations)
+    return env
 
 
 @functools.lru_cache(maxsize=None)
