@@ -5,6 +5,7 @@ Few compilations: MJX compiles slowly on a CPU, so each test reuses one function
 """
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -83,22 +84,40 @@ def test_joined_environments_step_as_the_batch_of_all_their_domains(mixed_run):
         env.joined(batched.make_env(DOMAINS[:1], 1, env.episode_length, 8))
 
 
+def scan_lengths(jaxpr) -> set[int]:
+    """The lengths of every `lax.scan` in `jaxpr`, nested ones included."""
+    found = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            found.add(eqn.params["length"])
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            found |= scan_lengths(sub)
+    return found
+
+
 def test_line_search_iterations_reach_the_solver_and_a_sufficient_cap_keeps_the_physics(
         mixed_run):
-    """Hopper's brax environment runs 50 line-search steps, most of them no-ops: a cap
-    that every search of these steps fits in gives the same trajectory, and a cap of 1
-    another one (so the setting reaches MJX's solver), if only by rounding here."""
+    """Hopper's brax environment runs 50 line-search steps, most of them no-ops: with a
+    cap the solver's scan has the cap's length, and one that every search of these steps
+    fits in gives the same trajectory bit for bit."""
     env, keys, actions, transitions = mixed_run
+    capped = batched.make_env(DOMAINS, 1, env.episode_length,
+                              line_search_iterations=CAP_THAT_FITS)
     assert env.domain_model(0).opt.ls_iterations == 50
-    reached = {}
-    for cap in (1, CAP_THAT_FITS):
-        capped = batched.make_env(DOMAINS, 1, env.episode_length, line_search_iterations=cap)
-        assert capped.domain_model(2).opt.ls_iterations == cap
-        reached[cap] = np.asarray(run_fixed_actions(capped, keys, actions).next_obs)
-    assert registry.make_brax_env("hopper").sys.opt.ls_iterations == 50  # the cached env's
-    expected = np.asarray(transitions.next_obs)
-    np.testing.assert_array_equal(reached[CAP_THAT_FITS], expected)
-    assert not np.array_equal(reached[1], expected)
+    assert capped.domain_model(2).opt.ls_iterations == CAP_THAT_FITS
+
+    def step(env):  # reset and step traced, not run: MJX's eager reset takes a minute
+        def reset_and_step(keys):
+            state = env.reset_from_keys(keys)
+            return env.step(state, actions[0], state)
+
+        return jax.make_jaxpr(reset_and_step)(keys).jaxpr
+
+    own_lengths, capped_lengths = scan_lengths(step(env)), scan_lengths(step(capped))
+    assert 50 in own_lengths and CAP_THAT_FITS not in own_lengths
+    assert CAP_THAT_FITS in capped_lengths and 50 not in capped_lengths
+    np.testing.assert_array_equal(run_fixed_actions(capped, keys, actions).next_obs,
+                                  transitions.next_obs)
     with pytest.raises(ValueError, match="line_search_iterations=-2 must be >= 1, or 0"):
         batched.make_env(DOMAINS, 1, line_search_iterations=-2)
     # brax's own trainers get a copy with the cap; the cached environment stays.
