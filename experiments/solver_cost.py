@@ -51,6 +51,10 @@ from tcrl_jax.envs.domains import Domain  # noqa: E402
 OWN = 0  # env.line_search_iterations of the environment's own setting
 
 
+def setting_name(cap: int) -> str:
+    return "env" if cap == OWN else f"cap={cap}"
+
+
 def random_actions(key: jax.Array, steps: int, num_envs: int, action_size: int) -> jax.Array:
     return jax.random.uniform(key, (steps, num_envs, action_size), minval=-1, maxval=1)
 
@@ -97,7 +101,6 @@ def seconds_of(function, *args) -> tuple[float, float]:
 def measure(robot: str, env_config: config_lib.EnvConfig, steps: int,
             caps: list[int]) -> dict:
     source = Domain(robot)
-    env_config = dataclasses.replace(env_config, name=robot, episode_length=1000)
     envs = {cap: dataclasses.replace(env_config, line_search_iterations=cap).make(
         [source], env_config.num_source_envs) for cap in [OWN, *caps]}
     own = envs[OWN]
@@ -115,7 +118,7 @@ def measure(robot: str, env_config: config_lib.EnvConfig, steps: int,
                            "one_step_qpos_max_abs_change": float(np.max(dqpos)),
                            "one_step_qvel_max_abs_change": float(np.max(dqvel)),
                            "qvel_max_abs": float(np.max(qvel))})
-        records["env" if cap == OWN else f"cap={cap}"] = record
+        records[setting_name(cap)] = record
     for record in records.values():
         record["speed_over_env_setting"] = (record["env_steps_per_s"]
                                             / records["env"]["env_steps_per_s"])
@@ -130,25 +133,23 @@ def policy_returns(run_dir: pathlib.Path, caps: list[int]) -> dict:
     policies = checkpoint.load_policy(run_dir / "source", ppo.policy_template(),
                                       config.checkpoint_meta("ppo"))
     evaluate = jax.jit(lambda env, policy, key: ppo.evaluate(env, policy, key))
+
+    def per_seed(cap: int, key: jax.Array) -> list[dict]:
+        env = dataclasses.replace(config.env, line_search_iterations=cap).make(
+            [config.source_domain()], 2 * config.eval_episodes)
+        found = [evaluate(env, jax.tree.map(lambda x: x[seed], policies), key)
+                 for seed in range(config.seeds)]
+        return [{name: float(f[name]) for name in evaluation.EVAL_KEYS[:2]} for f in found]
+
     out = {"run_dir": str(run_dir), "robot": config.env.name,
            "eval_episodes": config.eval_episodes, "settings": {}}
     for cap in [OWN, *caps]:
-        env_config = dataclasses.replace(config.env, line_search_iterations=cap)
-        env = env_config.make([config.source_domain()], 2 * config.eval_episodes)
-        per_seed = []
-        for seed in range(config.seeds):
-            policy = jax.tree.map(lambda x: x[seed], policies)
-            found = evaluate(env, policy, jax.random.key(12345))
-            per_seed.append({key: float(found[key]) for key in evaluation.EVAL_KEYS[:2]})
-        out["settings"]["env" if cap == OWN else f"cap={cap}"] = per_seed
-        print(config.env.name, "cap", cap or "own", per_seed, flush=True)
-    # The same evaluation under the environment's own setting with another key: how far
-    # two draws of the episodes' starts and samples move the returns.
-    env = config.env.make([config.source_domain()], 2 * config.eval_episodes)
-    out["env_other_key"] = [
-        {key: float(found[key]) for key in evaluation.EVAL_KEYS[:2]}
-        for found in (evaluate(env, jax.tree.map(lambda x: x[seed], policies),
-                               jax.random.key(54321)) for seed in range(config.seeds))]
+        out["settings"][setting_name(cap)] = per_seed(cap, jax.random.key(12345))
+        print(config.env.name, setting_name(cap), out["settings"][setting_name(cap)],
+              flush=True)
+    # The own setting with another key: how far two draws of the episodes' starts and
+    # samples move the returns (the same program: no compilation).
+    out["env_other_key"] = per_seed(OWN, jax.random.key(54321))
     return out
 
 
