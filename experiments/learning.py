@@ -1,14 +1,18 @@
 """Learning at equal env steps: our PPO against brax's PPO on the same MJX environment.
 
     python experiments/learning.py [--env hopper] [--preset fast] [--env-steps 3000000]
-        [--seeds 3] [--evals 10] [--parts ours,brax] [--budget-s 540] [--brax-seeds-per-call 0]
-        [--brax-reward-scaling 1.0] [--set key=value ...] [--out experiments/results] [--tag gpu]
+        [--seeds 3] [--evals 10] [--parts ours,brax] [--budget-s 540] [--eval-reserve-s 90]
+        [--brax-seeds-per-call 0] [--brax-reward-scaling 1.0] [--set key=value ...]
+        [--tar-dir DIR] [--unpack-dir DIR] [--out experiments/results] [--tag gpu]
 
 - ours: the product itself, `python -m tcrl_jax.train env=<env> algo=ppo preset=<preset>
   seeds=<seeds> ppo.total_env_steps=<env steps> eval_every=<env steps / evals>` (the
   seeds vmapped in one program), run through `pipeline_run.advance`: it runs within
-  `--budget-s` and resumes from its checkpoint at the next call
-  (experiments/runs/learning_<env>_<tag>/, git-ignored).
+  `--budget-s` less `--eval-reserve-s`, which are kept for the final evaluation of its
+  policies in this process, and resumes from its checkpoint at the next call
+  (experiments/runs/learning_<env>_<tag>/, git-ignored). A device machine starts bare:
+  `--tar-dir` packs that run folder into DIR/learning_<env>_<tag>.tgz (or parts) to carry
+  back, and `--unpack-dir` restores it from there before the run.
 - brax: `brax.training.agents.ppo.train`, one seed after another, on the same robot,
   solver setting (`env.line_search_iterations`), number of environments and env steps,
   with our configuration's settings wherever
@@ -16,7 +20,8 @@
   `--brax-reward-scaling` (ours scales rewards by a running statistic instead); a seed
   already in the results file is not run again, so a call stopped at its limit keeps
   the seeds it finished; a seed cannot stop midway, so one starts only where the
-  longest finished so far fits in what is left of `--budget-s` (`brax_seed_fits`).
+  longest finished so far, its final evaluation included, fits in what is left of
+  `--budget-s` (`brax_seed_fits`).
 `--env-steps` is rounded up to whole collects between the `--evals` evaluations, so that
 both run the same steps (`equal_budget`). Both are evaluated the same way at the end:
 `evaluation.evaluate` (one episode in each of 2 x eval_episodes environments of the
@@ -69,6 +74,11 @@ UNMATCHED = {
                   "not set, so brax runs with it off",
     "initialization": "ours orthogonal, last policy layer x 0.01; brax's lecun_uniform",
 }
+
+
+# Seconds kept after our run for its final evaluation: on an H100, halfcheetah's at
+# preset=fast (3 policies, one compilation) did not finish in the 30 s a call had left.
+EVAL_RESERVE_S = 90.0
 
 
 # brax's own default reward factor; results files from before the factor was recorded
@@ -124,21 +134,25 @@ def final_evaluation(config: config_lib.Config, act, policies: list) -> list[dic
 
 
 def run_ours(config: config_lib.Config, overrides: list[str], name: str,
-             budget_s: float) -> dict | None:
-    """Advance our run within `budget_s`; its summary and curves once finished."""
+             budget_s: float, tar: str = "") -> dict | None:
+    """Advance our run within `budget_s` (packing its folder into `tar` if given); its
+    summary, curves and final evaluation once finished."""
     start = time.perf_counter()
-    pipeline_run.advance(name, config.env.name, overrides, budget_s)
+    pipeline_run.advance(name, config.env.name, overrides, budget_s, tar)
     run_dir = pipeline_run.run_folder(name)
     summary_path = run_dir / "source" / "summary.json" if run_dir else None
     if summary_path is None or not summary_path.exists():
         return None
     summary = json.loads(summary_path.read_text())
+    evaluation_start = time.perf_counter()
     ppo = PPO(config.ppo, *registry.env_sizes(config.env.name), config.env.num_source_envs)
     policies = checkpoint.load_policy(run_dir / "source", ppo.policy_template(),
                                       config.checkpoint_meta("ppo"))
     finals = final_evaluation(
         config, lambda p, deterministic: ppo.policy(p["params"], p["obs_stats"], deterministic),
         [jax.tree.map(lambda x: x[seed], policies) for seed in range(config.seeds)])
+    evaluation_s = time.perf_counter() - evaluation_start
+    print(f"# our final evaluation: {evaluation_s:.0f} s (--eval-reserve-s keeps time for it)")
     curve = {}
     with open(run_dir / "source" / "metrics.csv") as rows:
         for row in csv.DictReader(rows):
@@ -146,7 +160,7 @@ def run_ours(config: config_lib.Config, overrides: list[str], name: str,
             if not np.isnan(value):
                 curve.setdefault(int(row["env_steps"]), []).append(value)
     return {"run_dir": str(run_dir), "last_call_wall_s": time.perf_counter() - start,
-            "env_steps": summary["env_steps"],
+            "final_evaluation_s": evaluation_s, "env_steps": summary["env_steps"],
             "final_per_seed": finals,
             "final": {key: loop.mean_std([f[key] for f in finals])
                       for key in evaluation.EVAL_KEYS[:2]},
@@ -196,8 +210,11 @@ def run_brax_seed(config: config_lib.Config, settings: dict, seed: int, env_step
         policy = make_policy(policy_params, deterministic=deterministic)
         return lambda obs, key: policy(obs, key)[0]
 
+    evaluation_start = time.perf_counter()
     (final,) = final_evaluation(config, act, [params])
-    return {"seed": seed, "wall_s": wall_s, "final": final, "curve": records,
+    return {"seed": seed, "wall_s": wall_s,
+            "final_evaluation_s": time.perf_counter() - evaluation_start,
+            "final": final, "curve": records,
             "env_steps": records[-1]["env_steps"] if records else None}
 
 
@@ -208,12 +225,18 @@ def brax_seeds_to_run(finished: list[dict], seeds: int, per_call: int) -> list[i
     return left[:per_call] if per_call else left
 
 
+def longest_seed_s(finished: list[dict]) -> float:
+    """The longest a finished brax seed took, its final evaluation included (seeds
+    recorded before that was timed count their training alone); 0 with none."""
+    return max((run["wall_s"] + run.get("final_evaluation_s", 0.0) for run in finished),
+               default=0.0)
+
+
 def brax_seed_fits(finished: list[dict], seconds_left: float) -> bool:
     """Whether another brax seed should start with `seconds_left` of the call's budget: a
     seed cannot stop midway, so one starts only where the longest seed finished so far
     took no longer (the first whenever any time is left: nothing tells its length yet)."""
-    return seconds_left > 0 and (not finished
-                                 or max(run["wall_s"] for run in finished) <= seconds_left)
+    return seconds_left > 0 and longest_seed_s(finished) <= seconds_left
 
 
 def plot(result: dict, path: pathlib.Path) -> None:
@@ -290,6 +313,14 @@ def main() -> None:
                         help="seconds this call may take: our run stops within them, and a "
                              "brax seed starts only where the longest one so far fits in "
                              "what is left")
+    parser.add_argument("--eval-reserve-s", type=float, default=EVAL_RESERVE_S,
+                        help="seconds of --budget-s kept after our run for the final "
+                             "evaluation of its policies (default: %(default)s)")
+    parser.add_argument("--tar-dir", default="",
+                        help="pack our run folder into DIR/learning_<env>_<tag>.tgz")
+    parser.add_argument("--unpack-dir", default="",
+                        help="first restore our run folder from DIR/learning_<env>_<tag>.tgz "
+                             "(or its parts), where one is there")
     parser.add_argument("--brax-seeds-per-call", type=int, default=0,
                         help="run at most this many brax seeds in this call (0: all left)")
     parser.add_argument("--brax-reward-scaling", type=float, default=BRAX_REWARD_SCALING,
@@ -303,11 +334,14 @@ def main() -> None:
     parts = args.parts.split(",")
     unknown = sorted(set(parts) - set(PARTS))
     if (unknown or args.evals < 1 or args.seeds < 1 or args.brax_seeds_per_call < 0
-            or not 0 < args.brax_reward_scaling < float("inf")):
+            or not 0 < args.brax_reward_scaling < float("inf")
+            or not 0 <= args.eval_reserve_s < args.budget_s):
         raise SystemExit(f"--parts {unknown} (allowed {list(PARTS)}), --evals={args.evals} "
                          f"and --seeds={args.seeds} (both >= 1), --brax-seeds-per-call="
                          f"{args.brax_seeds_per_call} (>= 0), --brax-reward-scaling="
-                         f"{args.brax_reward_scaling} (> 0, finite): check these")
+                         f"{args.brax_reward_scaling} (> 0, finite), --eval-reserve-s="
+                         f"{args.eval_reserve_s} (>= 0, below --budget-s={args.budget_s}): "
+                         "check these")
     try:
         chosen = config_lib.parse_overrides([f"env={args.env}", "algo=ppo",
                                              f"preset={args.preset}", *args.set])
@@ -328,6 +362,9 @@ def main() -> None:
     out = pathlib.Path(args.out)
     path = out / f"{name}.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
+    carried = pathlib.Path(args.unpack_dir) / f"{name}.tgz"
+    if "ours" in parts and args.unpack_dir and pipeline_run.archive_files(carried):
+        pipeline_run.unpack(name, carried)
     check_same_comparison(previous, path, name, config, overrides, settings)
     result = {"provenance": common.provenance(), "env": args.env, "preset": args.preset,
               "num_envs": config.env.num_source_envs, "env_steps": env_steps,
@@ -341,7 +378,9 @@ def main() -> None:
         plot(result, out / f"{name}.png")
 
     if "ours" in parts:
-        found = run_ours(config, overrides, name, args.budget_s)
+        budget_s = args.budget_s - args.eval_reserve_s - (time.perf_counter() - call_start)
+        tar = str(pathlib.Path(args.tar_dir) / f"{name}.tgz") if args.tar_dir else ""
+        found = run_ours(config, overrides, name, budget_s, tar)
         if found is not None:
             result["parts"]["ours"] = {**found, "provenance": result["provenance"]}
         save()
@@ -350,9 +389,9 @@ def main() -> None:
         for seed in brax_seeds_to_run(brax["seeds"], args.seeds, args.brax_seeds_per_call):
             seconds_left = args.budget_s - (time.perf_counter() - call_start)
             if not brax_seed_fits(brax["seeds"], seconds_left):
-                longest = max((run["wall_s"] for run in brax["seeds"]), default=0.0)
                 print(f"# brax seed {seed} not started: {seconds_left:.0f} s of --budget-s "
-                      f"left, a seed took up to {longest:.0f} s; the next call runs it")
+                      f"left, a seed took up to {longest_seed_s(brax['seeds']):.0f} s; the "
+                      "next call runs it")
                 break
             brax["seeds"].append({**run_brax_seed(config, settings, seed, env_steps,
                                                   args.evals),

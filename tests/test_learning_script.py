@@ -96,12 +96,19 @@ def test_a_brax_seed_starts_only_where_the_longest_so_far_fits_in_the_budget_lef
     finished = [{"seed": 0, "wall_s": 475.0}, {"seed": 1, "wall_s": 300.0}]
     assert learning.brax_seed_fits(finished, 475.0)
     assert not learning.brax_seed_fits(finished, 474.0)
+    # A seed's final evaluation runs within the call too.
+    evaluated = [{"seed": 0, "wall_s": 400.0, "final_evaluation_s": 50.0}]
+    assert learning.brax_seed_fits(evaluated, 450.0)
+    assert not learning.brax_seed_fits(evaluated, 449.0)
 
 
 @pytest.mark.parametrize("flag, value", [("--brax-reward-scaling", "0"),
                                          ("--brax-reward-scaling", "nan"),
                                          ("--brax-reward-scaling", "inf"),
-                                         ("--seeds", "0")])
+                                         ("--seeds", "0"),
+                                         ("--eval-reserve-s", "-1"),
+                                         ("--eval-reserve-s", "nan"),
+                                         ("--eval-reserve-s", "540.0")])
 def test_bad_arguments_are_refused_before_anything_runs(monkeypatch, tmp_path, flag, value):
     monkeypatch.setattr(sys, "argv", ["learning.py", flag, value, "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match=f"{flag}={value}"):
@@ -132,3 +139,30 @@ def test_a_call_starts_no_brax_seed_its_budget_cannot_hold(monkeypatch, tmp_path
     assert ran == [0, 1]
     result = json.loads((tmp_path / "learning_hopper_t.json").read_text())
     assert [run["seed"] for run in result["parts"]["brax"]["seeds"]] == [0, 1]
+
+
+def test_our_run_gets_the_budget_less_the_evaluation_reserve_and_travels_packed(
+        monkeypatch, tmp_path):
+    clock = {"now": 0.0}
+    calls = []
+    carry, out = tmp_path / "carry", tmp_path / "out"
+    carry.mkdir()
+    (carry / "learning_hopper_t.tgz").write_bytes(b"an earlier call's archive")
+
+    def fake_run_ours(config, overrides, name, budget_s, tar):
+        calls.append(("run", name, budget_s, tar))
+        return None  # not finished in this call
+
+    monkeypatch.setattr(learning, "time",
+                        types.SimpleNamespace(perf_counter=lambda: clock["now"]))
+    monkeypatch.setattr(learning.pipeline_run, "unpack",
+                        lambda name, carried: calls.append(("unpack", name, carried)))
+    monkeypatch.setattr(learning, "run_ours", fake_run_ours)
+    monkeypatch.setattr(learning, "plot", lambda result, path: None)
+    monkeypatch.setattr(sys, "argv", ["learning.py", "--parts", "ours", "--preset", "smoke",
+                                      "--budget-s", "500", "--eval-reserve-s", "120",
+                                      "--unpack-dir", str(carry), "--tar-dir", str(out),
+                                      "--out", str(out), "--tag", "t"])
+    learning.main()
+    assert calls == [("unpack", "learning_hopper_t", carry / "learning_hopper_t.tgz"),
+                     ("run", "learning_hopper_t", 380.0, str(out / "learning_hopper_t.tgz"))]
