@@ -14,7 +14,8 @@
   `--tar-dir` packs that run folder into DIR/learning_<env>_<tag>.tgz (or parts) to carry
   back, and `--unpack-dir` restores it from there before the run.
 - brax: `brax.training.agents.ppo.train`, one seed after another, on the same robot,
-  solver setting (`env.line_search_iterations`), number of environments and env steps,
+  solver setting (`env.line_search_iterations`), float32 matmul precision
+  (`matmul_precision`), number of environments and env steps,
   with our configuration's settings wherever
   brax has the same knob (`brax_settings`), and brax's constant reward factor from
   `--brax-reward-scaling` (ours scales rewards by a running statistic instead); a seed
@@ -53,7 +54,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
 import pipeline_run  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
-from tcrl_jax import checkpoint, evaluation, loop  # noqa: E402
+from tcrl_jax import checkpoint, evaluation, loop, train  # noqa: E402
 from tcrl_jax.agents.ppo import PPO, PPOConfig  # noqa: E402
 from tcrl_jax.envs import registry  # noqa: E402
 
@@ -354,6 +355,8 @@ def main() -> None:
                                  args.brax_reward_scaling)
     except (config_lib.ConfigError, ValueError) as error:
         raise SystemExit(f"error: {error}")
+    # brax's PPO in this process computes as our run's process does.
+    train.set_matmul_precision(config.matmul_precision)
     if env_steps != args.env_steps:
         print(f"# --env-steps {args.env_steps:,} rounded up to {env_steps:,}: {args.evals} "
               f"evaluations {eval_every:,} steps apart, whole collects of "

@@ -206,6 +206,8 @@ class DistributedConfig:
 
 ALGOS = ("ppo", "tcrl")
 EVAL_MODES = ("auto", "alongside", "separate")
+# jax.lax.Precision's names for float32 matrix products; "default" keeps jax's setting.
+MATMUL_PRECISIONS = ("default", "high", "highest")
 ATTACKER_CRITICS = ("inherited", "fresh")  # transfer.attacker_critic
 MAZE = "maze"
 ENVIRONMENTS = (*registry.ROBOTS, MAZE)
@@ -252,6 +254,13 @@ class Config:
     # share). auto: alongside on one accelerator; separate on a CPU, on several
     # devices (which split the training environments) and for env=maze.
     eval_mode: str = "auto"
+    # jax's precision for float32 matrix products, in the physics and the networks alike,
+    # set before anything compiles and saved with the run, so that a resume computes as
+    # its start did. default: jax's own (JAX_DEFAULT_MATMUL_PRECISION), which on NVIDIA
+    # GPUs since Ampere (A100, H100, H200) is TF32, a 10-bit mantissa; highest: full
+    # float32 there too (MuJoCo Playground's advice, for results that agree across GPUs);
+    # high: bfloat16 x3. A CPU computes float32 whichever is chosen.
+    matmul_precision: str = "default"
     # Checkpoint the whole training state likewise (and at the end).
     checkpoint_every: int = 150_000
     # With the environments' physics (about 4.7 KB per hopper environment), so that a
@@ -309,6 +318,9 @@ class Config:
                 raise ConfigError(f"{key}={getattr(self, key)} must be >= 0 (0: only at the end)")
         if self.eval_mode not in EVAL_MODES:
             raise ConfigError(f"eval_mode={self.eval_mode!r}; allowed: {list(EVAL_MODES)}")
+        if self.matmul_precision not in MATMUL_PRECISIONS:
+            raise ConfigError(f"matmul_precision={self.matmul_precision!r}; allowed: "
+                              f"{list(MATMUL_PRECISIONS)}")
         if self.env.name not in ENVIRONMENTS:
             raise ConfigError(f"env={self.env.name!r} is not a known environment; allowed: "
                               f"{sorted(ENVIRONMENTS)}")

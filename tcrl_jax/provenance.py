@@ -35,6 +35,8 @@ def provenance() -> dict:
         "commit": commit + ("+dirty" if dirty else ""),
         "device": f"{device.platform}: {getattr(device, 'device_kind', str(device))}",
         "num_devices": jax.device_count(),
+        # What float32 matrix products computed in (TF32 on recent NVIDIA GPUs by default).
+        "matmul_precision": jax.config.jax_default_matmul_precision or "default",
         "host": platform.node(),
         "python": platform.python_version(),
         "versions": versions,

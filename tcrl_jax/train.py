@@ -17,6 +17,8 @@ import pathlib
 import sys
 from typing import Callable, Sequence
 
+import jax
+
 from tcrl_jax import config as config_lib
 from tcrl_jax import sharding, stopping
 
@@ -66,6 +68,13 @@ def run_stages(config: config_lib.Config, run_dir: pathlib.Path,
             raise stopping.Stopped(name, None, signum)
 
 
+def set_matmul_precision(precision: str) -> None:
+    """Make `precision` (`Config.matmul_precision`) jax's default for float32 matrix
+    products traced from here on; "default" leaves jax's own setting as it is."""
+    if precision != "default":
+        jax.config.update("jax_default_matmul_precision", precision)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help", "help") for a in argv):
@@ -84,6 +93,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(config_lib.format_config(config))
     if config.dry_run:
         return 0
+    set_matmul_precision(config.matmul_precision)
     # Heavy imports only once the config is valid.
     from tcrl_jax import checkpoint, pipeline, randomization
 

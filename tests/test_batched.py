@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from tcrl_jax import provenance, train
 from tcrl_jax.envs import batched, physics, registry
 from tcrl_jax.envs.domains import Domain
 
@@ -84,15 +85,26 @@ def test_joined_environments_step_as_the_batch_of_all_their_domains(mixed_run):
         env.joined(batched.make_env(DOMAINS[:1], 1, env.episode_length, 8))
 
 
+def equations(jaxpr):
+    """Every equation of `jaxpr`, those of nested jaxprs included."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            yield from equations(sub)
+
+
 def scan_lengths(jaxpr) -> set[int]:
     """The lengths of every `lax.scan` in `jaxpr`, nested ones included."""
-    found = set()
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "scan":
-            found.add(eqn.params["length"])
-        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-            found |= scan_lengths(sub)
-    return found
+    return {eqn.params["length"] for eqn in equations(jaxpr) if eqn.primitive.name == "scan"}
+
+
+def traced_reset_and_step(env, keys, action):
+    """env's reset and step traced, not run: MJX's eager reset takes a minute."""
+    def reset_and_step(keys):
+        state = env.reset_from_keys(keys)
+        return env.step(state, action, state)
+
+    return jax.make_jaxpr(reset_and_step)(keys).jaxpr
 
 
 def test_line_search_iterations_reach_the_solver_and_a_sufficient_cap_keeps_the_physics(
@@ -106,14 +118,8 @@ def test_line_search_iterations_reach_the_solver_and_a_sufficient_cap_keeps_the_
     assert env.domain_model(0).opt.ls_iterations == 50
     assert capped.domain_model(2).opt.ls_iterations == CAP_THAT_FITS
 
-    def step(env):  # reset and step traced, not run: MJX's eager reset takes a minute
-        def reset_and_step(keys):
-            state = env.reset_from_keys(keys)
-            return env.step(state, actions[0], state)
-
-        return jax.make_jaxpr(reset_and_step)(keys).jaxpr
-
-    own_lengths, capped_lengths = scan_lengths(step(env)), scan_lengths(step(capped))
+    own_lengths = scan_lengths(traced_reset_and_step(env, keys, actions[0]))
+    capped_lengths = scan_lengths(traced_reset_and_step(capped, keys, actions[0]))
     assert 50 in own_lengths and CAP_THAT_FITS not in own_lengths
     assert CAP_THAT_FITS in capped_lengths and 50 not in capped_lengths
     np.testing.assert_array_equal(run_fixed_actions(capped, keys, actions).next_obs,
@@ -156,3 +162,27 @@ def test_auto_reset_keeps_termination_truncation_and_returns():
                     assert not np.allclose(tr.obs[t + 1, e], tr.next_obs[t, e])
             elif t + 1 < 60:
                 np.testing.assert_array_equal(tr.obs[t + 1, e], tr.next_obs[t, e])
+
+
+def test_matmul_precision_reaches_every_matrix_product_of_the_physics(mixed_run):
+    """`matmul_precision=highest` (full float32 where a GPU would use TF32) is in force in
+    every product MJX traces, and the run's provenance records it; `default` leaves
+    jax's setting."""
+    env, keys, actions, _ = mixed_run
+
+    def precisions() -> set:
+        return {eqn.params["precision"] for eqn in
+                equations(traced_reset_and_step(env, keys, actions[0]))
+                if eqn.primitive.name == "dot_general"}
+
+    assert precisions() == {None}
+    try:
+        train.set_matmul_precision("highest")
+        highest = jax.lax.Precision.HIGHEST
+        assert precisions() == {(highest, highest)}
+        assert provenance.provenance()["matmul_precision"] == "highest"
+        train.set_matmul_precision("default")
+        assert precisions() == {(highest, highest)}
+    finally:
+        jax.config.update("jax_default_matmul_precision", None)
+    assert provenance.provenance()["matmul_precision"] == "default"

@@ -107,6 +107,8 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
      "\\['inherited', 'fresh'\\]"),
     (["env=maze", "transfer.attacker_critic=fresh"], "has no critic"),
     (["env=maze", "transfer.reset_log_std=true"], "has no log-std"),
+    (["matmul_precision=tf32"], "matmul_precision='tf32'; allowed: \\['default', 'high', "
+     "'highest'\\]"),
     (["init_from=/nonexistent/run"], "no checkpoint found at /nonexistent/run"),
     (["distributed.num_processes=2"], "coordinator='' \\(one process\\): give "
      "distributed.coordinator=HOST:PORT"),
