@@ -240,6 +240,15 @@ def brax_seed_fits(finished: list[dict], seconds_left: float) -> bool:
     return seconds_left > 0 and longest_seed_s(finished) <= seconds_left
 
 
+def script_overrides(preset: str, seeds: int, env_steps: int, eval_every: int) -> list[str]:
+    """The overrides this script gives our run before the user's --set ones."""
+    return ["algo=ppo", f"preset={preset}", f"seeds={seeds}",
+            f"ppo.total_env_steps={env_steps}", f"eval_every={eval_every}"]
+
+
+SCRIPT_KEYS = {item.partition("=")[0] for item in script_overrides("", 0, 0, 0)}
+
+
 def plot(result: dict, path: pathlib.Path) -> None:
     import matplotlib
 
@@ -267,9 +276,13 @@ def plot(result: dict, path: pathlib.Path) -> None:
         ax.plot(steps, values.mean(0), "s-", label=f"brax PPO ({len(runs)} seeds{scaled})")
         ax.fill_between(steps, values.mean(0) - values.std(0), values.mean(0) + values.std(0),
                         alpha=0.2)
+    # The --set overrides, which the title would otherwise hide (e.g. a solver cap).
+    chosen = [item for item in result["overrides"]
+              if item.partition("=")[0] not in SCRIPT_KEYS]
     ax.set(xlabel="env steps", ylabel="deterministic evaluation return",
            title=f"{result['env']}, {result['num_envs']} envs, "
-                 f"{result['provenance']['device']}")
+                 f"{result['provenance']['device']}"
+                 + (f"\n{' '.join(chosen)}" if chosen else ""))
     ax.grid(True, alpha=0.3)
     if ax.lines:
         ax.legend()
@@ -348,8 +361,8 @@ def main() -> None:
                                              f"preset={args.preset}", *args.set])
         env_steps, eval_every = equal_budget(args.env_steps, chosen.ppo.steps_per_collect,
                                              args.evals)
-        overrides = ["algo=ppo", f"preset={args.preset}", f"seeds={args.seeds}",
-                     f"ppo.total_env_steps={env_steps}", f"eval_every={eval_every}", *args.set]
+        overrides = [*script_overrides(args.preset, args.seeds, env_steps, eval_every),
+                     *args.set]
         config = config_lib.parse_overrides([f"env={args.env}", *overrides])
         settings = brax_settings(config.ppo, config.env.num_source_envs,
                                  args.brax_reward_scaling)
