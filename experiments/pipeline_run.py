@@ -242,6 +242,11 @@ def _train(command: list[str], budget_s: float) -> bool:
     if how == "finished":
         print(f"# train exited with status {status}")
         return status == 0
+    if how == "asked to stop" and status == 0:
+        # Asked during its last stage's end, which stops no stage: nothing is left to resume.
+        print(f"# train finished its stages (status 0) after the stop request of the "
+              f"{budget_s:.0f} s budget")
+        return True
     print(f"# {how} within the budget of {budget_s:.0f} s (status {status}); run again to "
           "resume from its last checkpoint")
     return False

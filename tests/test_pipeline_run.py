@@ -234,3 +234,16 @@ def test_a_run_is_asked_to_stop_before_its_budget_and_killed_at_its_end(child, h
     argv = [sys.executable, "-c", f"import signal, sys, time; {child}"]
     assert pipeline_run.run_within(argv, budget_s=4, notice_s=2) == (how, status)
     assert time.monotonic() - started < 10
+
+
+@pytest.mark.parametrize("how, status, finished", [
+    ("finished", 0, True), ("finished", 2, False),
+    # The stop request came as its last stage ended: train exits 0, nothing to resume.
+    ("asked to stop", 0, True),
+    ("asked to stop", 143, False), ("killed", -9, False),
+])
+def test_a_train_that_ends_its_stages_after_the_stop_request_counts_as_finished(
+        monkeypatch, capsys, how, status, finished):
+    monkeypatch.setattr(pipeline_run, "run_within", lambda argv, budget_s: (how, status))
+    assert pipeline_run._train(["env=hopper"], 60) is finished
+    assert ("run again" in capsys.readouterr().out) is (how != "finished" and not finished)
