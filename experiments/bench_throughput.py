@@ -45,7 +45,7 @@ import bench_ppo  # noqa: E402
 import common  # noqa: E402
 from tcrl_jax import loop  # noqa: E402
 from tcrl_jax.agents.ppo import PPOConfig  # noqa: E402
-from tcrl_jax.envs import batched  # noqa: E402
+from tcrl_jax.envs import batched, registry  # noqa: E402
 
 PARTS = ("raw", "ppo", "tcrl", "brax", "vmapped", "paper")
 SWEPT = ("raw", "ppo", "tcrl", "brax")  # measured at every --envs size
@@ -198,9 +198,11 @@ def main() -> None:
     unknown = sorted(set(parts) - set(PARTS))
     if unknown:
         raise SystemExit(f"--parts: unknown {unknown}; allowed: {list(PARTS)}")
-    if args.line_search_iterations < 0:
-        raise SystemExit(f"--line-search-iterations {args.line_search_iterations}: must be "
-                         ">= 1, or 0 for the environment's own")
+    try:
+        registry.check_line_search_iterations(args.line_search_iterations,
+                                              "--line-search-iterations")
+    except ValueError as error:
+        raise SystemExit(f"error: {error}")
     out = pathlib.Path(args.out)
     name = f"bench_throughput_{args.env}_{args.tag}"
     result = {"provenance": common.provenance(), "env": args.env,

@@ -327,9 +327,11 @@ class Config:
         for key in ("num_source_envs", "envs_per_domain", "episode_length"):
             if getattr(self.env, key) < 1:
                 raise ConfigError(f"env.{key}={getattr(self.env, key)} must be >= 1")
-        if self.env.line_search_iterations < 0:
-            raise ConfigError(f"env.line_search_iterations={self.env.line_search_iterations} "
-                              "must be >= 1, or 0 for the robot's environment's own")
+        try:
+            registry.check_line_search_iterations(self.env.line_search_iterations,
+                                                  "env.line_search_iterations")
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
         if self.stage and not self.resume:
             raise ConfigError(f"stage={self.stage} runs one stage of an existing run: give "
                               "resume=<run folder> too")

@@ -194,9 +194,7 @@ def make_env(domains: Sequence[Domain], envs_per_domain: Sequence[int] | int = 1
     length = episode_length or registry.get_robot(batch.robot).episode_length
     if length < 1:
         raise ValueError(f"episode_length={length} must be >= 1")
-    if line_search_iterations < 0:
-        raise ValueError(f"line_search_iterations={line_search_iterations} must be >= 1, or 0 "
-                         "for the environment's own")
+    registry.check_line_search_iterations(line_search_iterations)
     return BatchedEnv(batch, jnp.asarray(index), int(length), int(line_search_iterations))
 
 

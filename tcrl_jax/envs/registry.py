@@ -97,6 +97,13 @@ def make_brax_env(name: str):
         return brax_envs.get_environment(get_robot(name).brax_name, backend="mjx")
 
 
+def check_line_search_iterations(iterations: int, name: str = "line_search_iterations") -> None:
+    """Raise ValueError, naming the value as `name`, unless `iterations` is a cap (>= 1)
+    or 0, the environment's own setting."""
+    if iterations < 0:
+        raise ValueError(f"{name}={iterations} must be >= 1, or 0 for the environment's own")
+
+
 def with_line_search(model, iterations: int):
     """`model` (a brax System / MJX model) whose solver runs `iterations` line-search
     steps; 0: `model` as it is (EnvConfig.line_search_iterations)."""
