@@ -259,14 +259,15 @@ class Progress:
         if self.silent:
             return
         now = time.perf_counter() - self.start
-        if self.first_step is None:  # the first call includes compilation
+        if self.first_step is None:  # the first call includes compilation: no rate yet
             self.first_step, self.start = step, time.perf_counter()
-            rate, eta = float("nan"), "…"
+            speed, eta = "…", "…"
         else:
             rate = (step - self.first_step) / max(now, 1e-9)
+            speed = f"{rate:,.0f}"
             eta = duration((self.total - step) / rate) if rate > 0 else "…"
         line = (f"[{self.stage}] {step:,}/{self.total:,} steps{self.each}  return "
-                f"{episode_return:8.2f}  {rate:,.0f} steps/s{' each' if self.each else ''}  "
+                f"{episode_return:8.2f}  {speed} steps/s{' each' if self.each else ''}  "
                 f"ETA {eta}")
         end = "\r" if self.stream.isatty() else "\n"
         print(line, end=end, file=self.stream, flush=True)

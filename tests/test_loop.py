@@ -456,7 +456,10 @@ def test_progress_line_says_when_its_steps_are_each_of_several_agents():
         progress = logging.Progress("source", 1000, stream=stream, agents=agents)
         progress.update(100, 1.0)
         progress.update(200, 2.0)
-        lines[agents] = stream.getvalue().splitlines()[-1]
+        first, lines[agents] = stream.getvalue().splitlines()
+        # The first line's time includes compilation: it gives no rate, not "nan".
+        assert "… steps/s" in first and "ETA …" in first and "nan" not in first
+        assert "nan" not in lines[agents] and "…" not in lines[agents]
     assert lines[1].startswith("[source] 200/1,000 steps  return") and "each" not in lines[1]
     assert lines[3].startswith("[source] 200/1,000 steps × 3  return")
     assert "steps/s each" in lines[3]
