@@ -3,26 +3,45 @@
 from __future__ import annotations
 
 import datetime
+import importlib.metadata
 import os
+import pathlib
 import platform
 import subprocess
 import sys
+
+PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
+
+
+def source_commit(package_dir: pathlib.Path = PACKAGE_DIR) -> str:
+    """The commit of the checkout this library runs from ("+dirty" with tracked changes),
+    or "unknown" where it runs from no checkout of its own (an installed copy). Asked of
+    the package's folder, not the working directory, which may be another project's
+    repository; and only where that repository tracks this file, since an installed copy
+    can sit inside one (a virtual environment in a user's project)."""
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", "-C", str(package_dir), *args], capture_output=True,
+                              text=True)
+
+    try:
+        if git("ls-files", "--error-unmatch", pathlib.Path(__file__).name).returncode:
+            return "unknown"
+        commit = git("rev-parse", "--short", "HEAD").stdout.strip()
+        dirty = git("status", "--porcelain", "--untracked-files=no").stdout.strip()
+    except OSError:  # no git on this machine
+        return "unknown"
+    return (commit + ("+dirty" if dirty else "")) if commit else "unknown"
 
 
 def provenance() -> dict:
     import jax
 
     # TCRL_COMMIT wins: the GPU machine's copy of the tree may carry a stale .git.
-    commit, dirty = os.environ.get("TCRL_COMMIT") or None, False
-    if commit is None:
-        try:
-            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                    text=True, check=True).stdout.strip()
-            dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                        capture_output=True, text=True).stdout.strip())
-        except (OSError, subprocess.CalledProcessError):
-            commit = "unknown"
-    versions = {}
+    commit = os.environ.get("TCRL_COMMIT") or source_commit()
+    try:
+        versions = {"tcrl_jax": importlib.metadata.version("tcrl-jax")}
+    except importlib.metadata.PackageNotFoundError:  # run from a tree not installed
+        versions = {"tcrl_jax": None}
     for module in ("jax", "jaxlib", "mujoco", "brax", "flax", "optax"):
         try:
             versions[module] = __import__(module).__version__
@@ -32,7 +51,7 @@ def provenance() -> dict:
     return {
         "command": " ".join(["python", *sys.argv]),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": commit + ("+dirty" if dirty else ""),
+        "commit": commit,
         "device": f"{device.platform}: {getattr(device, 'device_kind', str(device))}",
         "num_devices": jax.device_count(),
         # What float32 matrix products computed in (TF32 on recent NVIDIA GPUs by default).

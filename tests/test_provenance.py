@@ -1,0 +1,55 @@
+"""The commit a result records is the library checkout's, whatever the working directory."""
+
+import shutil
+import subprocess
+
+import pytest
+
+from tcrl_jax import provenance
+
+
+def git(directory, *args: str) -> str:
+    return subprocess.run(["git", "-C", str(directory), "-c", "user.name=test", "-c",
+                           "user.email=test@example.com", *args], capture_output=True,
+                          text=True, check=True).stdout.strip()
+
+
+def repository_with_a_commit(directory):
+    directory.mkdir(parents=True)
+    git(directory, "init", "-q")
+    (directory / "README").write_text("another project\n")
+    git(directory, "add", "README")
+    git(directory, "commit", "-q", "-m", "another project's commit")
+    return git(directory, "rev-parse", "--short", "HEAD")
+
+
+def test_the_commit_is_the_library_checkouts_not_the_working_directorys(tmp_path,
+                                                                           monkeypatch):
+    library = subprocess.run(["git", "-C", str(provenance.PACKAGE_DIR), "rev-parse", "--short",
+                              "HEAD"], capture_output=True, text=True)
+    if library.returncode:
+        pytest.skip("this copy of the library is not a git checkout")
+    other = repository_with_a_commit(tmp_path / "project")
+    monkeypatch.chdir(tmp_path / "project")
+    monkeypatch.delenv("TCRL_COMMIT", raising=False)
+    recorded = provenance.provenance()["commit"]
+    assert recorded.removesuffix("+dirty") == library.stdout.strip() != other
+    monkeypatch.setenv("TCRL_COMMIT", "abc1234")
+    assert provenance.provenance()["commit"] == "abc1234"
+
+
+def test_a_copy_that_no_repository_tracks_records_unknown(tmp_path):
+    assert provenance.source_commit(tmp_path) == "unknown"  # no repository at all
+    # An installed copy in a virtual environment inside another project's repository.
+    repository_with_a_commit(tmp_path / "project")
+    installed = tmp_path / "project" / ".venv" / "site-packages" / "tcrl_jax"
+    installed.mkdir(parents=True)
+    shutil.copy(provenance.__file__, installed)
+    assert provenance.source_commit(installed) == "unknown"
+    # Tracked there, it is that repository's commit, and "+dirty" once it is changed.
+    git(tmp_path / "project", "add", "-f", str(installed / "provenance.py"))
+    git(tmp_path / "project", "commit", "-q", "-m", "vendored")
+    commit = git(tmp_path / "project", "rev-parse", "--short", "HEAD")
+    assert provenance.source_commit(installed) == commit
+    (installed / "provenance.py").write_text("# changed\n")
+    assert provenance.source_commit(installed) == commit + "+dirty"
