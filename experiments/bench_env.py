@@ -23,7 +23,12 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import common  # noqa: E402
+from tcrl_jax.config import EnvConfig  # noqa: E402
 from tcrl_jax.envs import batched, domains  # noqa: E402
+
+# The solver's line-search cap of the library's environments (EnvConfig's default), which
+# every benchmark measures unless told another.
+LINE_SEARCH = EnvConfig.line_search_iterations
 
 
 def sample_domains(robot: str, count: int, key) -> list[domains.Domain]:
@@ -35,7 +40,7 @@ def sample_domains(robot: str, count: int, key) -> list[domains.Domain]:
 
 
 def make(robot: str, num_envs: int, mixed: bool, key,
-         line_search_iterations: int = 0) -> batched.BatchedEnv:
+         line_search_iterations: int = LINE_SEARCH) -> batched.BatchedEnv:
     source = domains.Domain(robot)
     if not mixed:
         return batched.make_env([source], num_envs,
@@ -94,7 +99,8 @@ def main() -> None:
                              args.repeats)}
             print({k: v for k, v in row.items() if k != "batched_leaves"}, flush=True)
             rows.append(row)
-    payload = {"benchmark": "bench_env", "env": args.env, **common.provenance(), "rows": rows}
+    payload = {"benchmark": "bench_env", "env": args.env, "line_search_iterations": LINE_SEARCH,
+               **common.provenance(), "rows": rows}
     for row in rows:
         if row["layout"] == "mixed":
             shared = next(r for r in rows if r["layout"] == "shared"

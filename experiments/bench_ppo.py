@@ -40,7 +40,7 @@ from tcrl_jax.envs import batched, domains, registry  # noqa: E402
 
 def time_ours(robot: str, num_envs: int, config: PPOConfig, num_runs: int, collects: int,
               calls: int, batching: str | None = None, env=None,
-              line_search_iterations: int = 0) -> dict:
+              line_search_iterations: int = bench_env.LINE_SEARCH) -> dict:
     """`num_runs` PPO runs of `num_envs` environments each in one program; `env` (a
     `loop.PerSeed` with a leading axis of `num_runs`) gives each run its own domains,
     by default they all share the source domain (with `line_search_iterations`)."""
@@ -69,7 +69,7 @@ def time_ours(robot: str, num_envs: int, config: PPOConfig, num_runs: int, colle
 
 
 def time_tcrl(robot: str, num_envs: int, config: PPOConfig, collects: int, calls: int,
-              line_search_iterations: int = 0) -> dict:
+              line_search_iterations: int = bench_env.LINE_SEARCH) -> dict:
     """TCRL on `num_envs` environments: half source, half 8 sampled unauthorized
     domains; `config.steps_per_collect` counts both halves. D_auth: zeros (the cost
     does not depend on its values)."""
@@ -114,7 +114,8 @@ def tcrl_fast_config(num_envs: int) -> PPOConfig:
                      minibatch_size=steps // 16, epochs=4)
 
 
-def time_brax(robot: str, num_envs: int, line_search_iterations: int = 0) -> dict:
+def time_brax(robot: str, num_envs: int,
+              line_search_iterations: int = bench_env.LINE_SEARCH) -> dict:
     from brax.training.agents.ppo import train as brax_ppo
 
     common.patch_brax_for_new_jax()
@@ -150,7 +151,8 @@ def main() -> None:
     parser.add_argument("--tag", default=jax.default_backend())
     args = parser.parse_args()
     parts = args.parts.split(",")
-    result = {"provenance": common.provenance(), "env": args.env, "parts": {}}
+    result = {"provenance": common.provenance(), "env": args.env,
+              "line_search_iterations": bench_env.LINE_SEARCH, "parts": {}}
     name, out = f"bench_ppo_{args.env}_{args.tag}", pathlib.Path(args.out)
 
     def report(part: str, value) -> None:

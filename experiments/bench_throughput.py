@@ -20,7 +20,8 @@ peak memory after a size is that size's peak):
   TCRL on 32 + 32 envs x 64 steps, and PPO on 64 envs x 64 steps (TCRL's env count
   and rollout length).
 Every part's environments, brax's too, run the solver with `--line-search-iterations`
-line-search steps (`env.line_search_iterations`; 0, the default: the environment's own).
+line-search steps (`env.line_search_iterations`, whose default, 4, is this flag's; 0: the
+environment's own, which results before 2026-12-23 ran).
 Writes bench_throughput_<env>_<tag>.json (after every part, so a call stopped at its
 limit keeps what finished) and a plot beside it.
 """
@@ -179,8 +180,9 @@ def main() -> None:
     parser.add_argument("--brax-envs", default="", help="sizes for brax (default: --envs)")
     parser.add_argument("--runs", default="1,8,32,128")
     parser.add_argument("--calls", type=int, default=3)
-    parser.add_argument("--line-search-iterations", type=int, default=0,
-                        help="the solver's line-search steps (0: the environment's own)")
+    parser.add_argument("--line-search-iterations", type=int, default=bench_env.LINE_SEARCH,
+                        help="the solver's line-search steps (0: the environment's own; "
+                             "default: the library's, %(default)s)")
     parser.add_argument("--out", default=str(common.RESULTS))
     parser.add_argument("--tag", default=jax.default_backend())
     parser.add_argument("--worker", default="", help=argparse.SUPPRESS)

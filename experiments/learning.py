@@ -30,8 +30,9 @@ source domain, half deterministic, half sampling) with the same key; the curves 
 each library's own periodic evaluation (deterministic). Writes
 learning_<env>_<tag>.json after every part and seed (each with the provenance of the
 call that ran it: the parts may come from separate device calls), and a plot. A results
-file or run folder of that tag made with other settings is refused
-(`check_same_comparison`). On a GPU this process, which runs brax, allocates memory as
+file or run folder of that tag whose recorded configuration resolves otherwise is
+refused (`check_same_comparison`): one made before the solver cap's default, 4, continues
+with `--set env.line_search_iterations=0`, the setting it ran. On a GPU this process, which runs brax, allocates memory as
 it goes, so that our run's child process gets the GPU's memory (pipeline_run.CHILD_ENV).
 """
 
@@ -289,12 +290,30 @@ def plot(result: dict, path: pathlib.Path) -> None:
     common.save_figure(fig, path)
 
 
+def differing_keys(saved: dict | None, config: config_lib.Config) -> list[str]:
+    """The top-level keys in which a saved configuration (a run folder's, a results
+    file's), as this version reads it (`config_lib.from_dict`: a key newer than the save
+    takes the value the run had), differs from `config`; run_root aside."""
+    if not saved:
+        return []
+    saved = config_lib.to_dict(config_lib.from_dict(saved))
+    wanted = config_lib.to_dict(config)
+    return sorted(k for k in wanted if k != "run_root" and saved.get(k) != wanted[k])
+
+
 def check_same_comparison(previous: dict, path: pathlib.Path, name: str,
                           config: config_lib.Config, overrides: list[str],
                           settings: dict) -> None:
     """Refuse to continue a comparison (its results file, our run folder) under other
     settings: brax seeds and our resumed run would otherwise mix two budgets."""
-    if previous and previous.get("overrides") != overrides:
+    # The resolved configurations, where the file records one: equal overrides resolve
+    # otherwise once a default changes (the solver's line-search cap did), and another
+    # spelling (a --set of the old default) may resolve alike.
+    differing = differing_keys(previous.get("config"), config)
+    if differing:
+        raise SystemExit(f"error: {path} holds a comparison configured with other "
+                         f"{differing}; choose another --tag or --out")
+    if previous and not previous.get("config") and previous.get("overrides") != overrides:
         raise SystemExit(f"error: {path} holds a comparison with {previous.get('overrides')}, "
                          f"not {overrides}; choose another --tag or --out")
     if previous.get("parts", {}).get("brax"):
@@ -305,11 +324,8 @@ def check_same_comparison(previous: dict, path: pathlib.Path, name: str,
     run_dir = pipeline_run.run_folder(name)
     if run_dir is None:
         return
-    # The saved run as this version reads it: a key newer than the run takes its default.
-    saved = config_lib.to_dict(config_lib.from_dict(json.loads(
-        (run_dir / config_lib.RUN_CONFIG).read_text())))
-    wanted = config_lib.to_dict(config)
-    differing = sorted(k for k in wanted if k != "run_root" and saved.get(k) != wanted[k])
+    differing = differing_keys(json.loads((run_dir / config_lib.RUN_CONFIG).read_text()),
+                               config)
     if differing:
         raise SystemExit(f"error: {run_dir} was started with other {differing}; choose "
                          f"another --tag, or remove that folder")

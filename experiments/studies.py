@@ -140,6 +140,10 @@ def _sweep(prefix: str, key: str, points) -> tuple[Run, ...]:
                  for label, value, unauth, auth in points)
 
 
+# The references below ran before the solver's line-search cap became the default
+# (2026-12-23): each keeps the environment's own setting, so that its variants share its
+# stages and compare with it under one physics.
+OWN_SOLVER = "env.line_search_iterations=0"
 # The finished Table 1 hopper run of the fast preset (experiments/carry/) and variants
 # of its TCRL stage: that run's reverse term was about 1 % of its source objective
 # (η/lr = 0.1 times L_MMD = β·MMD ≈ 0.1), and its policy's mean action kept its value on
@@ -148,7 +152,7 @@ def _sweep(prefix: str, key: str, points) -> tuple[Run, ...]:
 # names the span its D_auth had (authorized_dataset_size / num_envs steps), so that a rerun
 # reproduces it and a new variant shares its stages.
 HOPPER_FAST = Run("table1_hopper_fast", "hopper", ("preset=fast", "checkpoint_env_state=false",
-                                                   "authorized_dataset_steps=32"))
+                                                   "authorized_dataset_steps=32", OWN_SOLVER))
 
 
 def _key(override: str) -> str:
@@ -173,7 +177,7 @@ def _hopper_fast(label: str, *overrides: str) -> Run:
 # where a whole pipeline runs in about 20 minutes on a 2-core CPU. Not the paper's budget.
 IDP_CPU = Run("f5_idp_cpu", "inverted_double_pendulum",
               ("ppo.total_env_steps=300000", "authorized_env_steps=60000",
-               "authorized_dataset_steps=64"))
+               "authorized_dataset_steps=64", OWN_SOLVER))
 
 
 # The transfer stage evaluated at every log interval.
@@ -198,7 +202,7 @@ def _idp_cpu(label: str, *overrides: str) -> Run:
 # collapsed, unlike the fast preset's (RESULTS.md): which term does it? Not the paper's budget.
 HOPPER_CPU = Run("hopper_cpu_400k", "hopper",
                  ("ppo.total_env_steps=400000", "authorized_env_steps=80000",
-                  "transfer.eval_every=49152", "authorized_dataset_steps=64"))
+                  "transfer.eval_every=49152", "authorized_dataset_steps=64", OWN_SOLVER))
 
 
 def _hopper_cpu(label: str, *overrides: str) -> Run:
@@ -520,7 +524,7 @@ STUDIES = {
 # Tables 3-7 at the GPU preset, not the paper's budget: each variant on the Table 1
 # halfcheetah run with preset=fast (experiments/carry/), whose first stages it shares.
 CHEETAH_FAST = Run("table1_halfcheetah_fast", "halfcheetah",
-                   ("preset=fast", "checkpoint_env_state=false"), CHEETAH.paper)
+                   ("preset=fast", "checkpoint_env_state=false", OWN_SOLVER), CHEETAH.paper)
 STUDIES["tables_halfcheetah_fast"] = Study(
     "Tables 3-7 at preset=fast (halfcheetah; not the paper's budget)",
     (CHEETAH_FAST, *(dataclasses.replace(run, name=f"{run.name}_fast",

@@ -41,9 +41,11 @@ class EnvConfig:
     # domain); 0 keeps the robot's brax environment's own (50 on halfcheetah, hopper,
     # walker2d and inverted_double_pendulum, 4 on ant and humanoid). MJX runs the line
     # search as a scan of this many steps whatever a search needs, and under vmap each
-    # step costs, so fewer are faster; the physics changes only where a search needs more
-    # (experiments/solver_cost.py measures both).
-    line_search_iterations: int = 0
+    # step costs: 4 makes the 50-step robots 2-4x faster, with each step's result changed
+    # no more than another compiled program's rounding changes it on a GPU, and learning
+    # unchanged (experiments/PERFORMANCE.md). Run folders saved before this default
+    # existed ran the own setting (from_dict).
+    line_search_iterations: int = 4
 
     def make(self, domains: Sequence[domains_lib.Domain],
              envs_per_domain: Sequence[int] | int) -> BatchedEnv:
@@ -383,9 +385,12 @@ class Config:
         if self.algo != "tcrl":
             raise ConfigError(f"env=maze runs the whole DQN pipeline (algo=tcrl), not "
                               f"algo={self.algo}")
+        defaults = Config()
         for key in ("init_from", "domains.unauthorized", "stage", "env.line_search_iterations"):
             section, _, name = key.rpartition(".")
-            if getattr(getattr(self, section) if section else self, name):
+            value, default = (getattr(getattr(c, section) if section else c, name)
+                              for c in (self, defaults))
+            if value != default:
                 raise ConfigError(f"{key} is for the MuJoCo robots; env=maze does not take it")
         if self.transfer.attacker_critic != TransferConfig.attacker_critic:
             raise ConfigError(f"transfer.attacker_critic={self.transfer.attacker_critic} is for "
@@ -757,6 +762,9 @@ def from_dict(raw: dict) -> Config:
         return cls(**kwargs)
 
     config = build(Config, raw)
+    if "line_search_iterations" not in raw.get("env", {}):
+        # Saved before the key existed: the run's physics was the environment's own.
+        config.env.line_search_iterations = 0
     if "authorized_dataset_steps" not in raw:
         # Saved before the key existed: D_auth was a rollout's first size / num_envs
         # steps, the span this value names (a resume keeps the saved D_auth anyway).

@@ -141,6 +141,20 @@ def test_a_configuration_saved_before_the_d_auth_span_existed_reads_as_its_span(
     assert config_lib.from_dict(saved).authorized_dataset_steps == 512 // 16
 
 
+def test_a_configuration_saved_before_the_solver_cap_existed_reads_as_the_own_setting():
+    """Runs made before `env.line_search_iterations` ran each environment's own solver
+    setting (0), not today's default cap; a saved value is kept, the maze takes the
+    default and refuses any other."""
+    assert config_lib.Config().env.line_search_iterations == 4
+    saved = config_lib.to_dict(config_lib.parse_overrides(["env=halfcheetah"]))
+    assert config_lib.from_dict(saved).env.line_search_iterations == 4
+    del saved["env"]["line_search_iterations"]
+    assert config_lib.from_dict(saved).env.line_search_iterations == 0
+    config_lib.parse_overrides(["env=maze"])
+    with pytest.raises(config_lib.ConfigError, match="env.line_search_iterations is for the"):
+        config_lib.parse_overrides(["env=maze", "env.line_search_iterations=0"])
+
+
 def test_bad_files_named_by_the_configuration_are_refused(tmp_path):
     source_equal = tmp_path / "source_equal.json"
     source_equal.write_text('[{"robot": "hopper", "mass": {"torso": 2.0}}, {"robot": "hopper"}]')

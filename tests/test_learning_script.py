@@ -83,6 +83,23 @@ def test_a_comparison_is_not_continued_under_other_settings(tmp_path, monkeypatc
                                        config, chosen, scaled)
 
 
+def test_a_comparison_recorded_before_a_default_changed_continues_only_as_it_ran(tmp_path):
+    chosen = ["algo=ppo", "preset=smoke", "seeds=2", "ppo.total_env_steps=2048"]
+    recorded = config_lib.to_dict(config_lib.parse_overrides(["env=hopper", *chosen]))
+    del recorded["env"]["line_search_iterations"]  # before the key: the own solver setting
+    previous = {"overrides": chosen, "config": recorded}
+    now = config_lib.parse_overrides(["env=hopper", *chosen])
+    settings = learning.brax_settings(now.ppo, now.env.num_source_envs)
+    assert now.env.line_search_iterations != 0  # the default changed since
+    with pytest.raises(SystemExit, match=r"configured with other \['env'\]"):
+        learning.check_same_comparison(previous, tmp_path / "r.json", "learning_hopper_t",
+                                       now, chosen, settings)
+    pinned = [*chosen, "env.line_search_iterations=0"]
+    learning.check_same_comparison(previous, tmp_path / "r.json", "learning_hopper_t",
+                                   config_lib.parse_overrides(["env=hopper", *pinned]), pinned,
+                                   settings)  # other overrides, the configuration it ran
+
+
 def test_brax_seeds_left_are_run_at_most_per_call():
     finished = [{"seed": 1}]
     assert learning.brax_seeds_to_run(finished, 3, 0) == [0, 2]
