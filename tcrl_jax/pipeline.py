@@ -236,16 +236,28 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
 
 
 # A 2-core CPU without an accelerator, per robot: env steps per second of a paper-sized
-# PPO run (32 envs, Tianshou settings) and seconds to compile it and run its first call
-# (experiments/results/bench_throughput_<robot>_cpurate.json, `--parts vmapped --runs 1
-# --calls 2`, commit 870b4f0, 2026-12-17; rounded). The robots' physics differ by 13x.
-# Each stage compiles once, so a stage costs about compile + steps / rate: for the
-# inverted double pendulum's run at 300K steps (results/f5_idp_cpu) it gives 100 s for
-# the source stage, 399 s for the transfer and 160 s for TCRL (whose gradient step costs
-# more), against the 112 s, 379 s and 232 s measured.
-CPU_RATES: dict[str, tuple[int, int]] = {
-    "inverted_double_pendulum": (15_000, 40), "ant": (6_000, 55), "hopper": (4_500, 60),
-    "humanoid": (3_800, 85), "walker2d": (2_500, 65), "halfcheetah": (1_100, 65)}
+# PPO run (32 envs, Tianshou settings) with the default line-search cap (4) and with the
+# environment's own setting (env.line_search_iterations=0; the same on ant and humanoid,
+# whose own is 4), and seconds to compile it and run its first call
+# (experiments/results/bench_throughput_<robot>_cpurate_{cap4,own}.json, `--parts vmapped
+# --runs 1 --calls 2 [--line-search-iterations 0]`, commit 3e8ea0c, 2026-12-23; rounded).
+# The robots' physics differ by 6x. Each stage compiles once, so a stage costs about
+# compile + steps / rate: checked at 870b4f0's rates on the inverted double pendulum's
+# run at 300K steps (results/f5_idp_cpu), it gave 100 s for the source stage, 399 s for
+# the transfer and 160 s for TCRL (whose gradient step costs more), against the 112 s,
+# 379 s and 232 s measured.
+CPU_RATES: dict[str, tuple[int, int, int]] = {
+    "inverted_double_pendulum": (31_000, 26_000, 35), "ant": (10_000, 10_000, 40),
+    "hopper": (10_400, 5_300, 45), "humanoid": (5_500, 5_500, 55),
+    "walker2d": (8_700, 3_600, 45), "halfcheetah": (4_800, 1_600, 55)}
+
+
+def cpu_rate(config: config_lib.Config) -> tuple[int, int]:
+    """Env steps/s and compilation seconds per stage of `config`'s robot on a 2-core CPU
+    (CPU_RATES): the own setting's rate for env.line_search_iterations=0, the default
+    cap's for any cap (one above 4 runs slower, so the time is then a lower bound)."""
+    capped, own, compile_s = CPU_RATES[config.env.name]
+    return (own if config.env.line_search_iterations == 0 else capped), compile_s
 
 
 def planned_stages(config: config_lib.Config) -> dict[str, tuple[int, int]]:
@@ -300,7 +312,7 @@ def cpu_notice(config: config_lib.Config, stages: Sequence[str],
         steps += agents * (each - done)
         names.append(f"{name} from its checkpoint at {done:,} of {each:,} env steps per "
                      "agent" if done else name)
-    rate, compile_s = CPU_RATES[config.env.name]
+    rate, compile_s = cpu_rate(config)
     which = "" if names == list(planned) else f" in its unfinished stages ({', '.join(names)})"
     return (f"# no accelerator: preset={config.preset} runs {steps:,} env steps{which}, about "
             f"{duration(len(left) * compile_s + steps / rate)} on a 2-core CPU "

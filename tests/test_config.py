@@ -232,6 +232,17 @@ def test_cpu_rates_cover_every_robot():
     assert set(pipeline.CPU_RATES) == set(registry.ROBOTS)
 
 
+def test_the_cpu_rate_is_the_solver_setting_s():
+    from tcrl_jax import pipeline
+
+    capped, own, compile_s = pipeline.CPU_RATES["halfcheetah"]
+    assert own < capped
+    assert pipeline.cpu_rate(config_lib.parse_overrides(["env=halfcheetah"])) == \
+        (capped, compile_s)
+    assert pipeline.cpu_rate(config_lib.parse_overrides(
+        ["env=halfcheetah", "env.line_search_iterations=0"])) == (own, compile_s)
+
+
 def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
     from tcrl_jax import loop, pipeline
 
@@ -241,7 +252,8 @@ def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
     planned = pipeline.planned_env_steps(config)
     fresh = pipeline.cpu_notice(config, names, tmp_path / "not-started")
     assert f"runs {sum(planned.values()):,} env steps, about" in fresh  # every stage
-    rate, compile_s = pipeline.CPU_RATES["inverted_double_pendulum"]
+    rate, compile_s = pipeline.cpu_rate(config)
+    assert (rate, compile_s) == pipeline.CPU_RATES["inverted_double_pendulum"][::2]
     seconds = len(planned) * compile_s + sum(planned.values()) / rate
     assert f"about {pipeline.duration(seconds)} on a 2-core CPU (inverted_double_pendulum: " \
         f"~{rate:,} env steps/s and ~{compile_s} s of compilation per stage" in fresh
