@@ -1,6 +1,7 @@
 """experiments/studies.py: the studies' overrides are valid configurations, and the
 table puts a run's numbers beside the paper's (hand-made transfer.json files)."""
 
+import dataclasses
 import json
 import pathlib
 import sys
@@ -188,6 +189,25 @@ def test_settings_given_to_every_run_are_the_reference_runs_too(tmp_path, monkey
         studies.start_from_nearest(variant)  # the call forgot the reference's settings
     run_dir = studies.start_from_nearest(variant, launch)
     assert json.loads((run_dir / "config.json").read_text())["checkpoint_env_state"] is False
+
+
+def test_a_reference_saved_before_the_solver_cap_shares_with_its_pinned_variants(
+        tmp_path, monkeypatch):
+    """table1_halfcheetah_fast ran the environment's own solver setting and saved no
+    env.line_search_iterations: its variants pin that setting (studies.OWN_SOLVER) and
+    share its stages; a variant at today's default shares none."""
+    study, runs, bases = _study_here(tmp_path, monkeypatch, "tables_halfcheetah_fast")
+    reference = _run_dir(tmp_path, study.reference)
+    saved = json.loads((reference / "config.json").read_text())
+    assert saved["env"].pop("line_search_iterations") == 0
+    (reference / "config.json").write_text(json.dumps(saved))
+    _finished_stages(reference, ("source", "authorized", "randomization"))
+    variant = runs["table3_no_mmd_fast"]
+    assert studies.OWN_SOLVER in variant.overrides
+    unpinned = dataclasses.replace(variant, name="unpinned", overrides=tuple(
+        o for o in variant.overrides if o != studies.OWN_SOLVER))
+    assert studies.shared_stages(unpinned, study.reference) == ()  # other physics: none
+    _start_copied(variant, bases, reference, ("source", "authorized", "randomization"))
 
 
 def _finished_stages(run_dir: pathlib.Path, stages) -> None:
