@@ -250,6 +250,14 @@ def script_overrides(preset: str, seeds: int, env_steps: int, eval_every: int) -
 SCRIPT_KEYS = {item.partition("=")[0] for item in script_overrides("", 0, 0, 0)}
 
 
+def devices(result: dict, records: list[dict]) -> str:
+    """The devices `records` (a part's or its seeds' entries) ran on, from each one's
+    provenance (the file's last call's where one has none): parts may come from separate
+    calls on different cards."""
+    found = [r.get("provenance", result["provenance"])["device"] for r in records]
+    return ", ".join(dict.fromkeys(found).keys())
+
+
 def plot(result: dict, path: pathlib.Path) -> None:
     import matplotlib
 
@@ -263,7 +271,8 @@ def plot(result: dict, path: pathlib.Path) -> None:
         values = ours["curve"]["eval_return_deterministic"]
         mean = np.asarray([np.mean(v) for v in values])
         std = np.asarray([np.std(v) for v in values])
-        ax.plot(steps, mean, "o-", label=f"ours ({len(values[0]) if values else 0} seeds)")
+        ax.plot(steps, mean, "o-", label=f"ours ({len(values[0]) if values else 0} seeds; "
+                                         f"{devices(result, [ours])})")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
     runs = result["parts"].get("brax", {}).get("seeds", [])
     if runs:
@@ -274,15 +283,15 @@ def plot(result: dict, path: pathlib.Path) -> None:
         values = np.asarray([[p[1] for p in run[:length]] for run in points])
         scaling = recorded_brax_settings(result)["reward_scaling"]
         scaled = f", reward × {scaling:g}" if scaling != BRAX_REWARD_SCALING else ""
-        ax.plot(steps, values.mean(0), "s-", label=f"brax PPO ({len(runs)} seeds{scaled})")
+        ax.plot(steps, values.mean(0), "s-",
+                label=f"brax PPO ({len(runs)} seeds{scaled}; {devices(result, runs)})")
         ax.fill_between(steps, values.mean(0) - values.std(0), values.mean(0) + values.std(0),
                         alpha=0.2)
     # The --set overrides, which the title would otherwise hide (e.g. a solver cap).
     chosen = [item for item in result["overrides"]
               if item.partition("=")[0] not in SCRIPT_KEYS]
     ax.set(xlabel="env steps", ylabel="deterministic evaluation return",
-           title=f"{result['env']}, {result['num_envs']} envs, "
-                 f"{result['provenance']['device']}"
+           title=f"{result['env']}, {result['num_envs']} envs"
                  + (f"\n{' '.join(chosen)}" if chosen else ""))
     ax.grid(True, alpha=0.3)
     if ax.lines:
