@@ -287,11 +287,14 @@ def plot(result: dict, path: pathlib.Path) -> None:
                 label=f"brax PPO ({len(runs)} seeds{scaled}; {devices(result, runs)})")
         ax.fill_between(steps, values.mean(0) - values.std(0), values.mean(0) + values.std(0),
                         alpha=0.2)
-    # The --set overrides, which the title would otherwise hide (e.g. a solver cap).
+    # The solver setting, whose default changed (a file without it ran the own one), and
+    # the other --set overrides, which the title would otherwise hide.
+    cap = result.get("config", {}).get("env", {}).get("line_search_iterations", 0)
     chosen = [item for item in result["overrides"]
-              if item.partition("=")[0] not in SCRIPT_KEYS]
+              if item.partition("=")[0] not in (*SCRIPT_KEYS, "env.line_search_iterations")]
     ax.set(xlabel="env steps", ylabel="deterministic evaluation return",
-           title=f"{result['env']}, {result['num_envs']} envs"
+           title=f"{result['env']}, {result['num_envs']} envs, line-search "
+                 + (f"cap {cap}" if cap else "steps: the environment's own")
                  + (f"\n{' '.join(chosen)}" if chosen else ""))
     ax.grid(True, alpha=0.3)
     if ax.lines:
