@@ -32,8 +32,9 @@ learning_<env>_<tag>.json after every part and seed (each with the provenance of
 call that ran it: the parts may come from separate device calls), and a plot. A results
 file or run folder of that tag whose recorded configuration resolves otherwise is
 refused (`check_same_comparison`): one made before the solver cap's default, 4, continues
-with `--set env.line_search_iterations=0`, the setting it ran. On a GPU this process, which runs brax, allocates memory as
-it goes, so that our run's child process gets the GPU's memory (pipeline_run.CHILD_ENV).
+with `--set env.line_search_iterations=0`, the setting it ran. On a GPU this process,
+which runs brax, allocates memory as it goes, so that our run's child process gets the
+GPU's memory (pipeline_run.CHILD_ENV).
 """
 
 from __future__ import annotations

@@ -255,7 +255,7 @@ CPU_RATES: dict[str, tuple[int, int, int]] = {
 def cpu_rate(config: config_lib.Config) -> tuple[int, int]:
     """Env steps/s and compilation seconds per stage of `config`'s robot on a 2-core CPU
     (CPU_RATES): the own setting's rate for env.line_search_iterations=0, the default
-    cap's for any cap (one above 4 runs slower, so the time is then a lower bound)."""
+    cap's for any cap (an estimate for caps other than 4: those above it run slower)."""
     capped, own, compile_s = CPU_RATES[config.env.name]
     return (own if config.env.line_search_iterations == 0 else capped), compile_s
 
