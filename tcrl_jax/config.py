@@ -762,8 +762,9 @@ def from_dict(raw: dict) -> Config:
         return cls(**kwargs)
 
     config = build(Config, raw)
-    if "line_search_iterations" not in raw.get("env", {}):
-        # Saved before the key existed: the run's physics was the environment's own.
+    if "line_search_iterations" not in raw.get("env", {}) and config.env.name != MAZE:
+        # Saved before the key existed: the run's physics was the environment's own (the
+        # maze has no MJX solver and keeps the default its check asks for).
         config.env.line_search_iterations = 0
     if "authorized_dataset_steps" not in raw:
         # Saved before the key existed: D_auth was a rollout's first size / num_envs

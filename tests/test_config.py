@@ -151,6 +151,9 @@ def test_a_configuration_saved_before_the_solver_cap_existed_reads_as_the_own_se
     del saved["env"]["line_search_iterations"]
     assert config_lib.from_dict(saved).env.line_search_iterations == 0
     config_lib.parse_overrides(["env=maze"])
+    maze = config_lib.to_dict(config_lib.parse_overrides(["env=maze"]))
+    del maze["env"]["line_search_iterations"]
+    config_lib.from_dict(maze).validate()  # a maze run saved before the key resumes
     with pytest.raises(config_lib.ConfigError, match="env.line_search_iterations is for the"):
         config_lib.parse_overrides(["env=maze", "env.line_search_iterations=0"])
 
