@@ -288,9 +288,11 @@ def plot(result: dict, path: pathlib.Path) -> None:
                 label=f"brax PPO ({len(runs)} seeds{scaled}; {devices(result, runs)})")
         ax.fill_between(steps, values.mean(0) - values.std(0), values.mean(0) + values.std(0),
                         alpha=0.2)
-    # The solver setting, whose default changed (a file without it ran the own one), and
-    # the other --set overrides, which the title would otherwise hide.
-    cap = result.get("config", {}).get("env", {}).get("line_search_iterations", 0)
+    # The solver setting, whose default changed (read as config_lib.from_dict reads a
+    # saved one; a file recording no configuration ran the own one), and the other --set
+    # overrides, which the title would otherwise hide.
+    cap = (config_lib.from_dict(result["config"]).env.line_search_iterations
+           if result.get("config") else 0)
     chosen = [item for item in result["overrides"]
               if item.partition("=")[0] not in (*SCRIPT_KEYS, "env.line_search_iterations")]
     ax.set(xlabel="env steps", ylabel="deterministic evaluation return",
