@@ -9,6 +9,7 @@ import pathlib
 import platform
 import subprocess
 import sys
+import tomllib
 
 PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
 
@@ -33,15 +34,30 @@ def source_commit(package_dir: pathlib.Path = PACKAGE_DIR) -> str:
     return (commit + ("+dirty" if dirty else "")) if commit else "unknown"
 
 
+def library_version(package_dir: pathlib.Path = PACKAGE_DIR) -> str | None:
+    """This library's version: that of the `pyproject.toml` beside the package where the
+    code runs from a source tree (an editable install, or a tree on PYTHONPATH as on the
+    GPU machine, which no installed metadata describes), else the installed
+    distribution's, else None."""
+    try:
+        with open(package_dir.parent / "pyproject.toml", "rb") as file:
+            project = tomllib.load(file).get("project", {})
+        if project.get("name") == "tcrl-jax" and "version" in project:
+            return project["version"]
+    except (OSError, tomllib.TOMLDecodeError):
+        pass  # an installed copy: no pyproject beside it
+    try:
+        return importlib.metadata.version("tcrl-jax")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
 def provenance() -> dict:
     import jax
 
     # TCRL_COMMIT wins: the GPU machine's copy of the tree may carry a stale .git.
     commit = os.environ.get("TCRL_COMMIT") or source_commit()
-    try:
-        versions = {"tcrl_jax": importlib.metadata.version("tcrl-jax")}
-    except importlib.metadata.PackageNotFoundError:  # run from a tree not installed
-        versions = {"tcrl_jax": None}
+    versions = {"tcrl_jax": library_version()}
     for module in ("jax", "jaxlib", "mujoco", "brax", "flax", "optax"):
         try:
             versions[module] = __import__(module).__version__

@@ -1,5 +1,6 @@
 """The commit a result records is the library checkout's, whatever the working directory."""
 
+import importlib.metadata
 import shutil
 import subprocess
 
@@ -53,3 +54,25 @@ def test_a_copy_that_no_repository_tracks_records_unknown(tmp_path):
     assert provenance.source_commit(installed) == commit
     (installed / "provenance.py").write_text("# changed\n")
     assert provenance.source_commit(installed) == commit + "+dirty"
+
+
+def test_the_version_is_the_source_trees_else_the_installed_ones(tmp_path, monkeypatch):
+    tree = tmp_path / "tree"
+    (tree / "tcrl_jax").mkdir(parents=True)
+    (tree / "pyproject.toml").write_text('[project]\nname = "tcrl-jax"\nversion = "9.8.7"\n')
+    assert provenance.library_version(tree / "tcrl_jax") == "9.8.7"
+    # Another project's pyproject beside a copy, or none: the installed metadata's, if any.
+    (tree / "pyproject.toml").write_text('[project]\nname = "other"\nversion = "1.0"\n')
+    monkeypatch.setattr(provenance.importlib.metadata, "version", lambda name: "0.5.0")
+    assert provenance.library_version(tree / "tcrl_jax") == "0.5.0"
+    (tree / "pyproject.toml").unlink()
+
+    def not_installed(name):
+        raise provenance.importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(provenance.importlib.metadata, "version", not_installed)
+    assert provenance.library_version(tree / "tcrl_jax") is None
+    monkeypatch.undo()
+    # This checkout, installed as the README says (editable): the tree's and the
+    # metadata's versions agree.
+    assert provenance.library_version() == importlib.metadata.version("tcrl-jax")
