@@ -7,7 +7,10 @@
 
 A study is a list of runs, each one `experiments/pipeline_run.py` run
 (experiments/runs/<name>/, its report collected in experiments/results/<name>/):
-- table1: halfcheetah, hopper and ant with the defaults (Table 1, Fig. 6, Fig. 7);
+- table1: halfcheetah, hopper and ant with the defaults (Table 1, Fig. 6, Fig. 7), at
+  the paper's budget as learning.py ran it (PAPER_BUDGET), taking the source stage of
+  learning.py's finished paper-budget runs (restore them with --unpack-dir
+  experiments/carry; `run table1 --until tcrl` draws Fig. 6);
 - table3: halfcheetah without the environment filtering, and without the MMD term;
 - table4: the randomization ranges' perturbation δ halved and quartered;
 - table5: T_threshold at 0.8 and 1.2 times its default;
@@ -92,6 +95,9 @@ class Study:
     # The run whose stages the variants share (see shared_stages); set below to the
     # default halfcheetah run for the paper's tables.
     reference: Run | None = None
+    # Finished runs made elsewhere whose stages the runs may take (learning.py's):
+    # `run --unpack-dir` restores them first and never advances them.
+    sources: tuple[Run, ...] = ()
     # One run per robot: `table` gives the mean ratios over them and Table 1's goals.
     mean_over_robots: bool = False
 
@@ -111,18 +117,29 @@ def _table1_paper(random: float, auth: float, auth_ratio: float, unauth: float,
             "tcrl_unauthorized": unauth, "tcrl_unauthorized_ratio": unauth_ratio}
 
 
+# The paper's budget as learning.py ran it (--preset paper --env-steps 3000000): 3M env
+# steps rounded up to 1,470 collects of 2,048, so that its ten evaluations fall every 147
+# collects. The paper tables' runs take it so that they take the source stage of
+# learning.py's finished runs (PAPER_PPO) instead of training it again.
+PAPER_BUDGET = ("ppo.total_env_steps=3010560", "eval_every=301056")
 # The paper's Table 1 (final returns and ratios to PPO_Random).
-CHEETAH = Run("table1_halfcheetah", "halfcheetah",
+CHEETAH = Run("table1_halfcheetah", "halfcheetah", PAPER_BUDGET,
               paper=_table1_paper(4123.66, 4207.33, 1.0203, 2516.65, 0.6103))
 TABLE1 = (CHEETAH,
-          Run("table1_hopper", "hopper",
+          Run("table1_hopper", "hopper", PAPER_BUDGET,
               paper=_table1_paper(2057.22, 2075.46, 1.0089, 1028.16, 0.4998)),
-          Run("table1_ant", "ant", paper=_table1_paper(2598.95, 2427.83, 0.9342, 1043.02, 0.4013)))
+          Run("table1_ant", "ant", PAPER_BUDGET,
+              paper=_table1_paper(2598.95, 2427.83, 0.9342, 1043.02, 0.4013)))
+# learning.py's PPO runs at that budget on the GPU (experiments/carry/; RESULTS.md, "Our
+# PPO at the paper's budget on the GPU"): algo=ppo runs the source stage alone, and trains
+# it as algo=tcrl does, so a paper table's run of the same robot takes it.
+PAPER_PPO = tuple(Run(f"learning_{run.env}_gpu_paper", run.env, ("algo=ppo", *PAPER_BUDGET))
+                  for run in TABLE1)
 PAPER_MEAN_RATIOS = {"tcrl_authorized_ratio": 0.9878, "tcrl_unauthorized_ratio": 0.5038}
 
 
 def _cheetah(name: str, overrides: tuple[str, ...], **paper) -> Run:
-    return Run(name, "halfcheetah", overrides, paper)
+    return Run(name, "halfcheetah", (*PAPER_BUDGET, *overrides), paper)
 
 
 def _reference(**paper) -> Run:
@@ -528,7 +545,9 @@ CHEETAH_FAST = Run("table1_halfcheetah_fast", "halfcheetah",
 STUDIES["tables_halfcheetah_fast"] = Study(
     "Tables 3-7 at preset=fast (halfcheetah; not the paper's budget)",
     (CHEETAH_FAST, *(dataclasses.replace(run, name=f"{run.name}_fast",
-                                         overrides=(*CHEETAH_FAST.overrides, *run.overrides))
+                                         overrides=(*CHEETAH_FAST.overrides,
+                                                    *(o for o in run.overrides
+                                                      if o not in PAPER_BUDGET)))
                      for table in ("table3", "table4", "table5", "table6", "table7")
                      for run in STUDIES[table].runs if run.name != CHEETAH.name)),
     reference=CHEETAH_FAST)
@@ -539,7 +558,10 @@ STUDIES["table1_fast"] = Study(
     (CHEETAH_FAST, dataclasses.replace(HOPPER_FAST, paper=TABLE1[1].paper),
      Run("table1_ant_fast", "ant", CHEETAH_FAST.overrides, TABLE1[2].paper)),
     reference=CHEETAH_FAST, mean_over_robots=True)
-STUDIES = {name: study if study.reference else dataclasses.replace(study, reference=CHEETAH)
+# The paper's studies: the default halfcheetah run is their reference, and learning.py's
+# paper-budget PPO runs their source stages.
+STUDIES = {name: study if study.reference
+           else dataclasses.replace(study, reference=CHEETAH, sources=PAPER_PPO)
            for name, study in STUDIES.items()}
 
 
@@ -590,6 +612,9 @@ def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
     changed = set()
     for override in differ:
         key = _key(override)
+        if key == "algo":  # which stages follow the source stage, which trains alike
+            changed.update(STAGES[1:])
+            continue
         first = next((stage for prefix, stage in FIRST_STAGE_READING.items()
                       if key == prefix or (prefix.endswith(".") and key.startswith(prefix))),
                      None)
@@ -600,6 +625,12 @@ def shared_stages(run: Run, base: Run = CHEETAH) -> tuple[str, ...]:
         if set(STAGE_INPUTS[stage]) & changed:
             changed.add(stage)
     return tuple(stage for stage in STAGES if stage not in changed)
+
+
+def study_bases(study: Study) -> tuple[Run, ...]:
+    """The runs `study`'s runs may take stages from, in the order `nearest_base` reads
+    them: its sources, its reference, its runs."""
+    return (*study.sources, study.reference, *study.runs)
 
 
 def nearest_base(run: Run, bases: tuple[Run, ...]) -> tuple[Run, pathlib.Path,
@@ -642,7 +673,8 @@ def start_from_nearest(run: Run, launch: tuple[str, ...] = (),
                                          f"run_root={pipeline_run.RUNS / run.name}",
                                          *run.overrides, *launch])
     theirs = config_lib.from_dict(json.loads((reference / config_lib.RUN_CONFIG).read_text()))
-    overridden = {_key(o) for o in (*run.overrides, *base.overrides)} | {"run_root"}
+    # Only where the two runs' overrides differ: one both give must have its value there.
+    overridden = {_key(o) for o in set(run.overrides) ^ set(base.overrides)} | {"run_root"}
     differ = sorted({_key(line) for line in set(config_lib.format_config(config)
                                                             .splitlines())
                      ^ set(config_lib.format_config(theirs).splitlines())} - overridden)
@@ -785,10 +817,12 @@ def main() -> None:
                       f"--env {run.env}{sets}")
     elif args.action == "run":
         deadline = time.monotonic() + args.budget_s
-        # Every carried run first, finished ones and the reference run too: the
-        # variants start from the stages of the reference run or of another variant.
+        # Every carried run first, the study's sources, finished runs and the reference
+        # run too: the runs start from the stages of a source, the reference run or
+        # another variant.
         study = STUDIES[args.study]
-        for name in dict.fromkeys([study.reference.name, *(r.name for r in study.runs)]):
+        for name in dict.fromkeys([*(r.name for r in study.sources), study.reference.name,
+                                   *(r.name for r in study.runs)]):
             carried = pathlib.Path(args.unpack_dir) / f"{name}.tgz"
             if args.unpack_dir and pipeline_run.archive_files(carried):
                 pipeline_run.unpack(name, carried)
@@ -807,7 +841,7 @@ def main() -> None:
                 pipeline_run.check_saved_overrides(started, run.env, args.set)
             if started is not None:
                 pipeline_run.complete_shared(started)
-            start_from_nearest(run, tuple(args.set), (study.reference, *study.runs))
+            start_from_nearest(run, tuple(args.set), study_bases(study))
             if not pipeline_run.advance(run.name, run.env, [*run.overrides, *args.set], left,
                                         tar, args.until):
                 break  # stopped by the budget: the next call resumes this run

@@ -146,8 +146,7 @@ def test_a_variant_starts_from_a_copy_of_the_reference_stages(tmp_path, monkeypa
     runs = {run.name: run for study in studies.STUDIES.values() for run in study.runs}
     variant = runs["table3_no_mmd"]
     assert studies.start_from_nearest(variant) is None  # no reference run yet
-    reference = pipeline.run_dir_for(config_lib.parse_overrides(
-        ["env=halfcheetah", f"run_root={tmp_path / 'table1_halfcheetah'}"]))
+    reference = _run_dir(tmp_path, studies.CHEETAH)
     for stage in ("source", "authorized"):
         (reference / stage).mkdir()
         (reference / stage / "summary.json").write_text("{}")
@@ -157,6 +156,10 @@ def test_a_variant_starts_from_a_copy_of_the_reference_stages(tmp_path, monkeypa
     saved = json.loads((reference / "config.json").read_text())
     (reference / "config.json").write_text(json.dumps({**saved, "seed": 5}))
     with pytest.raises(SystemExit, match="differently from table3_no_mmd in \\['seed'\\]"):
+        studies.start_from_nearest(variant)
+    # A key both runs override must hold their value there too.
+    (reference / "config.json").write_text(json.dumps({**saved, "eval_every": 150_000}))
+    with pytest.raises(SystemExit, match="in \\['eval_every'\\]"):
         studies.start_from_nearest(variant)
     (reference / "config.json").write_text(json.dumps(saved))
     run_dir = studies.start_from_nearest(variant)
@@ -179,7 +182,8 @@ def test_settings_given_to_every_run_are_the_reference_runs_too(tmp_path, monkey
                    if run.name == "table3_no_mmd")
     launch = ("checkpoint_env_state=false",)
     reference = pipeline.run_dir_for(config_lib.parse_overrides(
-        ["env=halfcheetah", f"run_root={tmp_path / 'table1_halfcheetah'}", *launch]))
+        ["env=halfcheetah", f"run_root={tmp_path / 'table1_halfcheetah'}",
+         *studies.CHEETAH.overrides, *launch]))
     for stage in ("source", "authorized"):
         (reference / stage).mkdir()
         (reference / stage / "summary.json").write_text("{}")
@@ -330,12 +334,12 @@ def test_a_run_takes_stages_only_from_one_listed_before_it(monkeypatch):
     monkeypatch.setattr(studies.pipeline_run, "run_folder", lambda name: pathlib.Path(name))
     monkeypatch.setattr(studies.pipeline, "is_finished", lambda folder, stage: True)
     for study in studies.STUDIES.values():
-        bases = (study.reference, *study.runs)
+        bases = studies.study_bases(study)
         names = [base.name for base in bases]
         for run in study.runs:
             nearest = studies.nearest_base(run, bases)
-            if run.name == study.reference.name:
-                assert nearest is None  # the reference takes none
+            if run.name == study.reference.name:  # the reference takes only a source's
+                assert nearest is None or nearest[0] in study.sources
             elif nearest is not None:
                 assert names.index(nearest[0].name) < names.index(run.name), run.name
     fast = {run.name: run for run in studies.STUDIES["readings_hopper_fast"].runs}
@@ -345,3 +349,22 @@ def test_a_run_takes_stages_only_from_one_listed_before_it(monkeypatch):
     assert studies.shared_stages(reading, reset) == studies.STAGES[:4]  # listed after it
     assert studies.nearest_base(reading, bases)[0] == studies.HOPPER_FAST
     assert studies.nearest_base(reset, bases)[0] == reading
+
+
+def test_a_paper_table_run_takes_the_source_stage_of_learning_pys_run(tmp_path, monkeypatch):
+    """learning.py's paper-budget run (algo=ppo) trains the source stage alone, as algo=tcrl
+    trains it: the paper tables' run of its robot takes that stage and no other, and its
+    configuration stays algo=tcrl's."""
+    study, runs, _ = _study_here(tmp_path, monkeypatch, "table1")
+    hopper = runs["table1_hopper"]
+    learned = next(source for source in study.sources if source.env == "hopper")
+    assert studies.shared_stages(hopper, learned) == ("source",)
+    assert studies.shared_stages(runs["table1_ant"], learned) == ()  # another robot
+    variant = next(run for run in studies.STUDIES["table3"].runs if run.name == "table3_no_mmd")
+    cheetah = next(source for source in study.sources if source.env == "halfcheetah")
+    assert studies.shared_stages(variant, cheetah) == ("source",)
+    learned_dir = _run_dir(tmp_path, learned)
+    assert studies.nearest_base(hopper, studies.study_bases(study)) is None  # unfinished
+    _finished_stages(learned_dir, ("source",))
+    run_dir = _start_copied(hopper, studies.study_bases(study), learned_dir, ("source",))
+    assert json.loads((run_dir / "config.json").read_text())["algo"] == "tcrl"
