@@ -252,9 +252,11 @@ def _train(command: list[str], budget_s: float) -> bool:
     return False
 
 
-def pending_stages(run_dir: pathlib.Path, until: str) -> list[str]:
-    """The unfinished stages of the run in `run_dir` up to and including `until`."""
+def pending_stages(run_dir: pathlib.Path, until: str = "") -> list[str]:
+    """The unfinished stages of the run in `run_dir` up to and including `until` (all of
+    its configuration's stages without it: algo=ppo's are the source stage alone)."""
     names = [name for name, _ in pipeline.stages_of(config_lib.load_run_config(str(run_dir)))]
+    until = until or names[-1]
     if until not in names:
         raise SystemExit(f"{until!r} is not a stage of {run_dir}; its stages: {names}")
     return [stage for stage in names[:names.index(until) + 1]
@@ -267,7 +269,7 @@ def advance(name: str, env: str, overrides: list[str], budget_s: float,
     with `until`, the unfinished ones up to that stage, one `stage=` call each (a
     started run: a study variant, whose first stages were copied from another run).
     Collects its report and numbers once it (or `until`) has finished; packs its folder
-    into `tar` if given. True once the report (or `until`) is finished."""
+    into `tar` if given. True once its last stage (or `until`) is finished."""
     deadline = time.monotonic() + budget_s
     run_dir = run_folder(name)
     if run_dir is None and until:
@@ -288,7 +290,7 @@ def advance(name: str, env: str, overrides: list[str], budget_s: float,
             if left < 30 or not _train([f"resume={run_dir}", f"stage={pending[0]}"], left):
                 break
     run_dir = run_folder(name)
-    finished = run_dir is not None and pipeline.is_finished(run_dir, until or "report")
+    finished = run_dir is not None and not pending_stages(run_dir, until)
     if finished:
         print(f"# numbers collected in {collect(run_dir, name)}")
     if tar and run_dir is not None:

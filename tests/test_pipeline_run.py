@@ -220,6 +220,17 @@ def test_advance_until_a_stage_runs_each_unfinished_stage_up_to_it_in_turn(
     calls.clear()
     assert pipeline_run.advance("variant", "hopper", [], 60, until="tcrl")  # nothing to run
     assert calls == []
+    # Without `until` a run is finished at its configuration's last stage: algo=ppo's
+    # source stage (learning.py's runs), algo=tcrl's report.
+    monkeypatch.setattr(pipeline_run, "_train", lambda command, budget_s: True)
+    assert not pipeline_run.advance("variant", "hopper", [], 60)
+    ppo = config_lib.parse_overrides(
+        ["env=hopper", "preset=smoke", "algo=ppo", f"run_root={tmp_path / 'runs' / 'ppo'}"])
+    ppo_dir = pipeline.run_dir_for(ppo)
+    assert pipeline_run.pending_stages(ppo_dir) == ["source"]
+    (ppo_dir / "source").mkdir()
+    (ppo_dir / "source" / "summary.json").write_text("{}")
+    assert pipeline_run.advance("ppo", "hopper", ["algo=ppo"], 60)
 
 
 @pytest.mark.parametrize("child, how, status", [
