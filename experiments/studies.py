@@ -30,7 +30,10 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
   start (tcrl.start=source) and the KL term on the finished fast-preset hopper run (restore it with --unpack-dir
   experiments/carry), which is that study's reference;
 - readings_hopper_cpu (not the paper's): which TCRL term stalls the source return on
-  hopper at the paper's preset and a CPU budget (reference hopper_cpu_400k).
+  hopper at the paper's preset and a CPU budget (reference hopper_cpu_400k);
+- readings_hopper_paper (not the paper's): that study's two telling readings at the paper's
+  budget, on table1_hopper's first three stages (restore it with --unpack-dir
+  experiments/carry).
 Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
 starts from a copy of the reference run's stages that its overrides do not touch
@@ -558,6 +561,27 @@ STUDIES["table1_fast"] = Study(
     (CHEETAH_FAST, dataclasses.replace(HOPPER_FAST, paper=TABLE1[1].paper),
      Run("table1_ant_fast", "ant", CHEETAH_FAST.overrides, TABLE1[2].paper)),
     reference=CHEETAH_FAST, mean_over_robots=True)
+# At the paper's budget the defaults kept 44.6 % of PPO's hopper source return (RESULTS.md,
+# "Fig. 6 at the paper's budget"). The CPU budget's two telling hopper readings (its fourth
+# round: the trainer with critic and statistics per group and no +L_MMD bonus kept the
+# source, 1.04 of PPO's, and was not protected; with β = 1 it kept 0.65 and was the first
+# policy a thief fine-tuned to less than scratch) on that run's first three stages: does
+# the budget change either verdict? Not in the paper.
+HOPPER_PAPER = TABLE1[1]
+PER_GROUP_NO_BONUS = ("tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0")
+
+
+def _hopper_paper(label: str, *overrides: str) -> Run:
+    return _reading(HOPPER_PAPER, "readings_hopper_paper", label, *overrides)
+
+
+STUDIES["readings_hopper_paper"] = Study(
+    "TCRL's per-group trainer and reverse weight on hopper at the paper's budget (the TCRL issue)",
+    (HOPPER_PAPER,
+     _hopper_paper("per_group_critic_statistics_no_bonus_beta_1", *PER_GROUP_NO_BONUS,
+                   "tcrl.beta=1"),
+     _hopper_paper("per_group_critic_statistics_no_bonus", *PER_GROUP_NO_BONUS)),
+    reference=HOPPER_PAPER, sources=PAPER_PPO)
 # The paper's studies: the default halfcheetah run is their reference, and learning.py's
 # paper-budget PPO runs their source stages.
 STUDIES = {name: study if study.reference

@@ -25,7 +25,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11 + 1
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11 + 1 + 2
 
 
 def test_halved_perturbation_halves_each_range():
@@ -104,7 +104,8 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
     assert studies.shared_stages(runs["readings_hopper_cpu_no_terms_near_source"],
                                  studies.HOPPER_CPU) == two
     # A study with its own reference: the overrides it shares with it are not its own.
-    readings = ("readings_hopper_fast", "readings_idp_cpu", "readings_hopper_cpu")
+    readings = ("readings_hopper_fast", "readings_idp_cpu", "readings_hopper_cpu",
+                "readings_hopper_paper")
     fast = studies.STUDIES["tables_halfcheetah_fast"]
     own = (*readings, "tables_halfcheetah_fast", "table1_fast")
     assert all(studies.STUDIES[name].reference == studies.CHEETAH
