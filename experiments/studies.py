@@ -659,8 +659,8 @@ def study_bases(study: Study) -> tuple[Run, ...]:
 
 def nearest_base(run: Run, bases: tuple[Run, ...]) -> tuple[Run, pathlib.Path,
                                                            tuple[str, ...]] | None:
-    """Of `bases` listed before `run` (a study's runs in order, its reference first; all
-    of them for a run not listed), the one `run` can take the most stages from
+    """Of `bases` listed before `run` (`study_bases`: a study's sources, its reference,
+    its runs in order; all of them for a run not listed), the one `run` can take the most stages from
     (`shared_stages`) among those whose folder here has finished them, with its folder
     and those stages; the first such on a tie; None if there is none. Only earlier ones:
     a carried run's archive leaves out the stages it copied, and `run --unpack-dir`
