@@ -732,6 +732,19 @@ def ours(run: Run, results: pathlib.Path) -> dict | None:
             "seeds": raw["seeds"], **ran_with(raw)}
 
 
+def collected_stages(run: Run, results: pathlib.Path) -> list[str]:
+    """The stages of `run` whose numbers `pipeline_run.collect` gathered in results/<name>/
+    (a run advanced `--until tcrl` has no report yet), those it copied from another run
+    included."""
+    folder = results / run.name
+    shared = folder / pipeline_run.SHARED
+    copied = json.loads(shared.read_text())["stages"] if shared.exists() else []
+    marker = {"randomization": folder / "randomization" / "domains.json",
+              "report": folder / "report.md"}
+    return [stage for stage in STAGES if stage in copied
+            or marker.get(stage, folder / stage / "summary.json").exists()]
+
+
 def ran_with(raw: dict) -> dict:
     """Commit(s), device(s) and last date of a report's invocations (`invocations`,
     or, in reports written before it, the last invocation alone)."""
@@ -746,7 +759,8 @@ def table(study_name: str, results: pathlib.Path) -> dict:
     and .md."""
     study = STUDIES[study_name]
     rows = [{"run": run.name, "env": run.env, "overrides": list(run.overrides),
-             "paper": run.paper, "ours": ours(run, results)} for run in study.runs]
+             "paper": run.paper, "ours": ours(run, results),
+             "collected": collected_stages(run, results)} for run in study.runs]
     out: dict = {"study": study_name, "title": study.title, "rows": rows,
                  "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     measured = [r["ours"] for r in rows if r["ours"] is not None]
@@ -785,8 +799,11 @@ def markdown(result: dict) -> str:
     for row in result["rows"]:
         mine, paper = row["ours"] or {}, row["paper"]
         cells = [f"{_cell(mine.get(k), r)} / {_cell(paper.get(k), r)}" for k, r in keys]
+        collected = row.get("collected")
         where = (f"{mine['seeds']}, {mine['commit']}, {mine['device']}, {mine['date']}"
-                 if mine else "missing: not run yet")
+                 if mine else f"missing: no report yet, stages {', '.join(collected)} "
+                 f"collected in results/{row['run']}/" if collected
+                 else "missing: not run yet")
         lines.append(f"| {row['run']} | {' '.join(row['overrides']) or 'defaults'} | "
                      + " | ".join(cells) + f" | {_cell(mine.get('source_tcrl_over_ppo'), True)}"
                      f" | {where} |")

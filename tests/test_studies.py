@@ -55,6 +55,17 @@ def test_table1_means_and_goals_from_hand_values(tmp_path):
     partial = studies.table("table1", tmp_path)
     assert partial["rows"][1]["ours"] is None and "mean" not in partial
     assert "missing: not run yet" in (tmp_path / "study_table1.md").read_text()
+    # A run advanced --until tcrl, its source stage copied: no report, its stages named.
+    hopper = tmp_path / "table1_hopper"
+    for stage in ("authorized", "tcrl"):
+        (hopper / stage).mkdir(parents=True)
+        (hopper / stage / "summary.json").write_text("{}")
+    (hopper / "randomization").mkdir()
+    (hopper / "randomization" / "domains.json").write_text("{}")
+    (hopper / studies.pipeline_run.SHARED).write_text('{"stages": ["source"]}')
+    assert studies.table("table1", tmp_path)["rows"][1]["collected"] == list(studies.STAGES[:4])
+    assert ("missing: no report yet, stages source, authorized, randomization, tcrl collected "
+            "in results/table1_hopper/") in (tmp_path / "study_table1.md").read_text()
     _report(tmp_path, "table1_hopper", 190, 100, scratch, {"ppo": 100, "tcrl": 96})
     _report(tmp_path, "table1_ant", 200, 60, scratch, {"ppo": 100, "tcrl": 90})
     result = studies.table("table1", tmp_path)
