@@ -229,15 +229,19 @@ def _hopper_cpu(label: str, *overrides: str) -> Run:
     return _reading(HOPPER_CPU, "readings_hopper_cpu", label, *overrides)
 
 
+PER_GROUP = ("tcrl.critic=per_group", "tcrl.statistics=per_group")
+NO_BONUS = "tcrl.mmd_bonus=0"
+PER_GROUP_NO_BONUS = (*PER_GROUP, NO_BONUS)
+
+
 def _per_group(label: str, *overrides: str) -> Run:
     """A hopper CPU reading with the critic and the statistics per group."""
-    return _hopper_cpu(f"per_group_critic_statistics_{label}", "tcrl.critic=per_group",
-                       "tcrl.statistics=per_group", *overrides)
+    return _hopper_cpu(f"per_group_critic_statistics_{label}", *PER_GROUP, *overrides)
 
 
 def _per_group_no_bonus(label: str, *overrides: str) -> Run:
     """The same without the +L_MMD bonus: the trainer that matched PPO's source return."""
-    return _per_group(f"no_bonus_{label}", "tcrl.mmd_bonus=0", *overrides)
+    return _per_group(f"no_bonus_{label}", NO_BONUS, *overrides)
 
 
 _THRESHOLD = RandomizationConfig().threshold_fraction
@@ -568,7 +572,6 @@ STUDIES["table1_fast"] = Study(
 # policy a thief fine-tuned to less than scratch) on that run's first three stages: does
 # the budget change either verdict? Not in the paper.
 HOPPER_PAPER = TABLE1[1]
-PER_GROUP_NO_BONUS = ("tcrl.critic=per_group", "tcrl.statistics=per_group", "tcrl.mmd_bonus=0")
 
 
 def _hopper_paper(label: str, *overrides: str) -> Run:
@@ -739,10 +742,8 @@ def collected_stages(run: Run, results: pathlib.Path) -> list[str]:
     folder = results / run.name
     shared = folder / pipeline_run.SHARED
     copied = json.loads(shared.read_text())["stages"] if shared.exists() else []
-    marker = {"randomization": folder / "randomization" / "domains.json",
-              "report": folder / "report.md"}
-    return [stage for stage in STAGES if stage in copied
-            or marker.get(stage, folder / stage / "summary.json").exists()]
+    # The collected folder keeps each stage's finished marker, as the run folder does.
+    return [stage for stage in STAGES if stage in copied or pipeline.is_finished(folder, stage)]
 
 
 def ran_with(raw: dict) -> dict:
@@ -862,8 +863,7 @@ def main() -> None:
         # run too: the runs start from the stages of a source, the reference run or
         # another variant.
         study = STUDIES[args.study]
-        for name in dict.fromkeys([*(r.name for r in study.sources), study.reference.name,
-                                   *(r.name for r in study.runs)]):
+        for name in dict.fromkeys(r.name for r in study_bases(study)):
             carried = pathlib.Path(args.unpack_dir) / f"{name}.tgz"
             if args.unpack_dir and pipeline_run.archive_files(carried):
                 pipeline_run.unpack(name, carried)

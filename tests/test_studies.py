@@ -61,7 +61,7 @@ def test_table1_means_and_goals_from_hand_values(tmp_path):
         (hopper / stage).mkdir(parents=True)
         (hopper / stage / "summary.json").write_text("{}")
     (hopper / "randomization").mkdir()
-    (hopper / "randomization" / "domains.json").write_text("{}")
+    (hopper / "randomization" / "domains.json").write_text('{"complete": true}')
     (hopper / studies.pipeline_run.SHARED).write_text('{"stages": ["source"]}')
     assert studies.table("table1", tmp_path)["rows"][1]["collected"] == list(studies.STAGES[:4])
     assert ("missing: no report yet, stages source, authorized, randomization, tcrl collected "
