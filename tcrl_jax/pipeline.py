@@ -20,6 +20,7 @@ import json
 import pathlib
 import time
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -235,29 +236,50 @@ def run_tcrl_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
                           eval_groups=eval_groups)
 
 
-# A 2-core CPU without an accelerator, per robot: env steps per second of a paper-sized
-# PPO run (32 envs, Tianshou settings) with the default line-search cap (4) and with the
-# environment's own setting (env.line_search_iterations=0; the same on ant and humanoid,
-# whose own is 4), and seconds to compile it and run its first call
-# (experiments/results/bench_throughput_<robot>_cpurate_{cap4,own}.json, `--parts vmapped
-# --runs 1 --calls 2 [--line-search-iterations 0]`, commit 3e8ea0c, 2026-12-23; rounded).
-# The robots' physics differ by 6x. Each stage compiles once, so a stage costs about
-# compile + steps / rate: checked at 870b4f0's rates on the inverted double pendulum's
-# run at 300K steps (results/f5_idp_cpu), it gave 100 s for the source stage, 399 s for
-# the transfer and 160 s for TCRL (whose gradient step costs more), against the 112 s,
-# 379 s and 232 s measured.
-CPU_RATES: dict[str, tuple[int, int, int]] = {
-    "inverted_double_pendulum": (31_000, 26_000, 35), "ant": (10_000, 10_000, 40),
-    "hopper": (10_400, 5_300, 45), "humanoid": (5_500, 5_500, 55),
-    "walker2d": (8_700, 3_600, 45), "halfcheetah": (4_800, 1_600, 55)}
+class CpuRate(NamedTuple):
+    """A robot's cost on a 2-core CPU without an accelerator: env steps per second with
+    the default line-search cap (4) and with the environment's own setting
+    (env.line_search_iterations=0), the TCRL stage's with the cap, and seconds to
+    compile a stage and run its first call."""
+
+    capped: int
+    own: int
+    tcrl_capped: int
+    compile_s: int
 
 
-def cpu_rate(config: config_lib.Config) -> tuple[int, int]:
-    """Env steps/s and compilation seconds per stage of `config`'s robot on a 2-core CPU
-    (CPU_RATES): the own setting's rate for env.line_search_iterations=0, the default
-    cap's for any cap (an estimate for caps other than 4: those above it run slower)."""
-    capped, own, compile_s = CPU_RATES[config.env.name]
-    return (own if config.env.line_search_iterations == 0 else capped), compile_s
+# The rates of a paper-sized PPO run (32 envs, Tianshou settings; the same on ant and
+# humanoid, whose own setting is 4) from experiments/results/
+# bench_throughput_<robot>_cpurate_{cap4,own}.json (`--parts vmapped --runs 1 --calls 2
+# [--line-search-iterations 0]`, commit 3e8ea0c, 2026-12-23), and the TCRL stage's (32 +
+# 32 envs, whose gradient step on a CPU costs 1.1-2x a PPO env step) from
+# bench_throughput_<robot>_cpurate_paper.json (`--parts paper --calls 2`, 906140a,
+# 2026-12-23); rounded. The robots' physics differ by 6x. Each stage compiles once, so a
+# stage costs about compile + steps / rate: hopper's TCRL stage at the paper's budget
+# (results/readings_hopper_paper_cpu) gives 47 min against the 50 measured.
+CPU_RATES: dict[str, CpuRate] = {
+    "inverted_double_pendulum": CpuRate(31_000, 26_000, 14_900, 35),
+    "ant": CpuRate(10_000, 10_000, 6_600, 40),
+    "hopper": CpuRate(10_400, 5_300, 6_500, 45),
+    "humanoid": CpuRate(5_500, 5_500, 2_600, 55),
+    "walker2d": CpuRate(8_700, 3_600, 6_700, 45),
+    "halfcheetah": CpuRate(4_800, 1_600, 4_300, 55)}
+
+
+def cpu_rate(config: config_lib.Config, stage: str = "source") -> tuple[int, int]:
+    """Env steps/s of `stage` of `config`'s robot on a 2-core CPU, and its compilation
+    seconds (CPU_RATES): the own setting's rate for env.line_search_iterations=0, the
+    default cap's for any cap (an estimate for caps other than 4: those above it run
+    slower). The TCRL stage's rate under the own setting adds the own setting's physics
+    time per env step to the capped TCRL step's (an estimate: not measured)."""
+    rate = CPU_RATES[config.env.name]
+    own = config.env.line_search_iterations == 0
+    if stage != "tcrl":
+        return (rate.own if own else rate.capped), rate.compile_s
+    if not own:
+        return rate.tcrl_capped, rate.compile_s
+    seconds_per_step = 1 / rate.tcrl_capped + 1 / rate.own - 1 / rate.capped
+    return round(1 / seconds_per_step), rate.compile_s
 
 
 def planned_stages(config: config_lib.Config) -> dict[str, tuple[int, int]]:
@@ -305,20 +327,23 @@ def cpu_notice(config: config_lib.Config, stages: Sequence[str],
     left = [name for name in stages if name in planned and not is_finished(run_dir, name)]
     if not left:
         return None
-    steps, names = 0, []
+    steps, seconds, names = 0, 0.0, []
     for name in left:
         agents, each = planned[name]
         done = min(checkpointed_steps(run_dir, name), each)
+        stage_rate, compile_s = cpu_rate(config, name)
         steps += agents * (each - done)
+        seconds += compile_s + agents * (each - done) / stage_rate
         names.append(f"{name} from its checkpoint at {done:,} of {each:,} env steps per "
                      "agent" if done else name)
     rate, compile_s = cpu_rate(config)
+    tcrl = f", TCRL ~{cpu_rate(config, 'tcrl')[0]:,}," if "tcrl" in left else ""
     which = "" if names == list(planned) else f" in its unfinished stages ({', '.join(names)})"
     return (f"# no accelerator: preset={config.preset} runs {steps:,} env steps{which}, about "
-            f"{duration(len(left) * compile_s + steps / rate)} on a 2-core CPU "
-            f"({config.env.name}: ~{rate:,} env steps/s and ~{compile_s} s of compilation "
-            "per stage; a GPU runs many seeds and candidates at once). For a result in "
-            "minutes: preset=smoke, or env=maze.")
+            f"{duration(seconds)} on a 2-core CPU ({config.env.name}: ~{rate:,} env "
+            f"steps/s{tcrl} and ~{compile_s} s of compilation per stage; a GPU runs many "
+            "seeds and candidates at once). For a result in minutes: preset=smoke, or "
+            "env=maze.")
 
 
 def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:

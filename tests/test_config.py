@@ -238,12 +238,25 @@ def test_cpu_rates_cover_every_robot():
 def test_the_cpu_rate_is_the_solver_setting_s():
     from tcrl_jax import pipeline
 
-    capped, own, compile_s = pipeline.CPU_RATES["halfcheetah"]
+    capped, own, tcrl_capped, compile_s = pipeline.CPU_RATES["halfcheetah"]
     assert own < capped
-    assert pipeline.cpu_rate(config_lib.parse_overrides(["env=halfcheetah"])) == \
-        (capped, compile_s)
-    assert pipeline.cpu_rate(config_lib.parse_overrides(
-        ["env=halfcheetah", "env.line_search_iterations=0"])) == (own, compile_s)
+    default = config_lib.parse_overrides(["env=halfcheetah"])
+    own_setting = config_lib.parse_overrides(["env=halfcheetah",
+                                              "env.line_search_iterations=0"])
+    assert pipeline.cpu_rate(default) == (capped, compile_s)
+    assert pipeline.cpu_rate(default, "transfer") == (capped, compile_s)
+    assert pipeline.cpu_rate(own_setting) == (own, compile_s)
+    assert pipeline.cpu_rate(default, "tcrl") == (tcrl_capped, compile_s)
+    # The own setting's TCRL step: the capped TCRL step plus the own setting's extra
+    # physics time, 1 / (1/4300 + 1/1600 - 1/4800) = 1540.3 env steps/s.
+    assert pipeline.cpu_rate(own_setting, "tcrl") == (1540, compile_s)
+
+
+def test_a_tcrl_env_step_costs_more_than_a_ppo_one_on_the_cpu():
+    from tcrl_jax import pipeline
+
+    for robot, rate in pipeline.CPU_RATES.items():
+        assert rate.tcrl_capped < rate.capped, robot
 
 
 def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
@@ -255,11 +268,12 @@ def test_cpu_notice_counts_the_stages_left_to_run(tmp_path):
     planned = pipeline.planned_env_steps(config)
     fresh = pipeline.cpu_notice(config, names, tmp_path / "not-started")
     assert f"runs {sum(planned.values()):,} env steps, about" in fresh  # every stage
-    rate, compile_s = pipeline.cpu_rate(config)
-    assert (rate, compile_s) == pipeline.CPU_RATES["inverted_double_pendulum"][::2]
-    seconds = len(planned) * compile_s + sum(planned.values()) / rate
+    capped, _, tcrl_rate, compile_s = pipeline.CPU_RATES["inverted_double_pendulum"]
+    seconds = len(planned) * compile_s + sum(
+        steps / (tcrl_rate if name == "tcrl" else capped) for name, steps in planned.items())
     assert f"about {pipeline.duration(seconds)} on a 2-core CPU (inverted_double_pendulum: " \
-        f"~{rate:,} env steps/s and ~{compile_s} s of compilation per stage" in fresh
+        f"~{capped:,} env steps/s, TCRL ~{tcrl_rate:,}, and ~{compile_s} s of compilation " \
+        "per stage" in fresh
     for stage in ("source", "authorized"):
         (tmp_path / stage).mkdir()
         (tmp_path / stage / loop.SUMMARY).write_text("{}")
