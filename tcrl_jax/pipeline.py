@@ -252,7 +252,7 @@ class CpuRate(NamedTuple):
 # humanoid, whose own setting is 4) from experiments/results/
 # bench_throughput_<robot>_cpurate_{cap4,own}.json (`--parts vmapped --runs 1 --calls 2
 # [--line-search-iterations 0]`, commit 3e8ea0c, 2026-12-23), and the TCRL stage's (32 +
-# 32 envs, whose gradient step on a CPU costs 1.1-2x a PPO env step) from
+# 32 envs, whose env step on a CPU costs 1.1-2.1x a PPO one, its update included) from
 # bench_throughput_<robot>_cpurate_paper.json (`--parts paper --calls 2`, 906140a,
 # 2026-12-23); rounded. The robots' physics differ by 6x. Each stage compiles once, so a
 # stage costs about compile + steps / rate: hopper's TCRL stage at the paper's budget
