@@ -740,8 +740,7 @@ def collected_stages(run: Run, results: pathlib.Path) -> list[str]:
     (a run advanced `--until tcrl` has no report yet), those it copied from another run
     included."""
     folder = results / run.name
-    shared = folder / pipeline_run.SHARED
-    copied = json.loads(shared.read_text())["stages"] if shared.exists() else []
+    copied = report.copied_stages(folder)[1]
     # The collected folder keeps each stage's finished marker, as the run folder does.
     return [stage for stage in STAGES if stage in copied or pipeline.is_finished(folder, stage)]
 
@@ -800,11 +799,13 @@ def markdown(result: dict) -> str:
     for row in result["rows"]:
         mine, paper = row["ours"] or {}, row["paper"]
         cells = [f"{_cell(mine.get(k), r)} / {_cell(paper.get(k), r)}" for k, r in keys]
-        collected = row.get("collected")
-        where = (f"{mine['seeds']}, {mine['commit']}, {mine['device']}, {mine['date']}"
-                 if mine else f"missing: no report yet, stages {', '.join(collected)} "
-                 f"collected in results/{row['run']}/" if collected
-                 else "missing: not run yet")
+        if mine:
+            where = f"{mine['seeds']}, {mine['commit']}, {mine['device']}, {mine['date']}"
+        elif row.get("collected"):
+            where = (f"missing: no report yet, stages {', '.join(row['collected'])} "
+                     f"collected in results/{row['run']}/")
+        else:
+            where = "missing: not run yet"
         lines.append(f"| {row['run']} | {' '.join(row['overrides']) or 'defaults'} | "
                      + " | ".join(cells) + f" | {_cell(mine.get('source_tcrl_over_ppo'), True)}"
                      f" | {where} |")

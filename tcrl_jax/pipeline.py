@@ -331,9 +331,9 @@ def cpu_notice(config: config_lib.Config, stages: Sequence[str],
     for name in left:
         agents, each = planned[name]
         done = min(checkpointed_steps(run_dir, name), each)
-        stage_rate, compile_s = cpu_rate(config, name)
+        stage_rate, stage_compile_s = cpu_rate(config, name)
         steps += agents * (each - done)
-        seconds += compile_s + agents * (each - done) / stage_rate
+        seconds += stage_compile_s + agents * (each - done) / stage_rate
         names.append(f"{name} from its checkpoint at {done:,} of {each:,} env steps per "
                      "agent" if done else name)
     rate, compile_s = cpu_rate(config)

@@ -62,7 +62,8 @@ def test_table1_means_and_goals_from_hand_values(tmp_path):
         (hopper / stage / "summary.json").write_text("{}")
     (hopper / "randomization").mkdir()
     (hopper / "randomization" / "domains.json").write_text('{"complete": true}')
-    (hopper / studies.pipeline_run.SHARED).write_text('{"stages": ["source"]}')
+    (hopper / studies.pipeline_run.SHARED).write_text(
+        '{"from": "runs/learning_hopper_gpu_paper/run", "stages": ["source"]}')
     assert studies.table("table1", tmp_path)["rows"][1]["collected"] == list(studies.STAGES[:4])
     assert ("missing: no report yet, stages source, authorized, randomization, tcrl collected "
             "in results/table1_hopper/") in (tmp_path / "study_table1.md").read_text()
