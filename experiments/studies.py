@@ -230,6 +230,8 @@ def _hopper_cpu(label: str, *overrides: str) -> Run:
 
 
 PER_GROUP = ("tcrl.critic=per_group", "tcrl.statistics=per_group")
+# The three ablation switches at once: no TCRL term (the trainers' control readings).
+NO_TERMS = ("tcrl.use_kl=false", "tcrl.use_reverse=false", "tcrl.use_mmd=false")
 NO_BONUS = "tcrl.mmd_bonus=0"
 PER_GROUP_NO_BONUS = (*PER_GROUP, NO_BONUS)
 
@@ -379,32 +381,25 @@ STUDIES = {
             # Every TCRL term off: PPO's objective on the source half of each minibatch,
             # the critic fit to both domains' returns. Whatever still separates its source
             # return from PPO's is the paired trainer's, not a term's.
-            _hopper_cpu("no_terms", "tcrl.use_kl=false", "tcrl.use_reverse=false",
-                        "tcrl.use_mmd=false"),
+            _hopper_cpu("no_terms", *NO_TERMS),
             # The same with the unauthorized half in (nearly) the source's physics (torso
             # mass x1.001): it separates what pooling two domains' critic targets and
             # statistics costs from what the paired trainer's structure does.
-            _hopper_cpu("no_terms_near_source", "tcrl.use_kl=false", "tcrl.use_reverse=false",
-                        "tcrl.use_mmd=false",
+            _hopper_cpu("no_terms_near_source", *NO_TERMS,
                         "domains.unauthorized=experiments/domains/hopper_near_source.json"),
             # The unauthorized group's own critic (tcrl.critic=per_group), without the
             # terms and with the defaults'.
-            _hopper_cpu("no_terms_per_group_critic", "tcrl.use_kl=false",
-                        "tcrl.use_reverse=false", "tcrl.use_mmd=false", "tcrl.critic=per_group"),
+            _hopper_cpu("no_terms_per_group_critic", *NO_TERMS, "tcrl.critic=per_group"),
             _hopper_cpu("per_group_critic", "tcrl.critic=per_group"),
             # What the per-group critic left of the gap to the near-source run (0.72
             # against 1.19): the observation normalizer on the source group alone and each
             # group's rewards scaled by its own return std (tcrl.statistics=per_group),
             # without the terms and with the defaults'.
-            _hopper_cpu("no_terms_per_group_critic_statistics", "tcrl.use_kl=false",
-                        "tcrl.use_reverse=false", "tcrl.use_mmd=false", "tcrl.critic=per_group",
-                        "tcrl.statistics=per_group"),
+            _hopper_cpu("no_terms_per_group_critic_statistics", *NO_TERMS, *PER_GROUP),
             _hopper_cpu("per_group_critic_statistics", "tcrl.critic=per_group",
                         "tcrl.statistics=per_group"),
             # Which of the two closes the gap: the per-group statistics with the shared critic.
-            _hopper_cpu("no_terms_per_group_statistics", "tcrl.use_kl=false",
-                        "tcrl.use_reverse=false", "tcrl.use_mmd=false",
-                        "tcrl.statistics=per_group"),
+            _hopper_cpu("no_terms_per_group_statistics", *NO_TERMS, "tcrl.statistics=per_group"),
             # With the per-group critic and statistics the trainer without terms matches
             # PPO (1.04) and the defaults' terms stall it (0.20): one term off at a time.
             _per_group("no_kl", "tcrl.use_kl=false"),
@@ -587,8 +582,7 @@ STUDIES["readings_hopper_paper"] = Study(
      # Both readings above kept about two thirds of PPO's source return at this budget,
      # where at the CPU budget the no-bonus one kept all of it: the same trainer with every
      # term off tells whether the terms or the paired trainer cost the last third here.
-     _hopper_paper("no_terms_per_group_critic_statistics", *PER_GROUP, "tcrl.use_kl=false",
-                   "tcrl.use_reverse=false", "tcrl.use_mmd=false"),
+     _hopper_paper("no_terms_per_group_critic_statistics", *PER_GROUP, *NO_TERMS),
      # Without terms it kept PPO's source return (1.03 of it), the no-bonus reading 0.67
      # with the KL to π_auth held at 0.5 (100-150 without the term): the KL anchor alone
      # off, the reverse term left at the defaults' weight.
