@@ -32,7 +32,8 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - readings_hopper_cpu (not the paper's): which TCRL term stalls the source return on
   hopper at the paper's preset and a CPU budget (reference hopper_cpu_400k);
 - readings_hopper_paper (not the paper's): that study's two telling readings at the paper's
-  budget, and its per-group trainer without terms and without the KL term, on
+  budget, and its per-group trainer without terms, without the KL term and without the
+  reverse term, on
   table1_hopper's first three stages (restore it with --unpack-dir experiments/carry).
 Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
@@ -587,7 +588,11 @@ STUDIES["readings_hopper_paper"] = Study(
      # with the KL to π_auth held at 0.5 (100-150 without the term): the KL anchor alone
      # off, the reverse term left at the defaults' weight.
      _hopper_paper("per_group_critic_statistics_no_bonus_no_kl", *PER_GROUP_NO_BONUS,
-                   "tcrl.use_kl=false")),
+                   "tcrl.use_kl=false"),
+     # Without the KL anchor it kept 0.57, less than with it (0.67): the anchor is not the
+     # source's cost. The reverse term alone off, the KL anchor kept, names the cost directly.
+     _hopper_paper("per_group_critic_statistics_no_bonus_no_reverse", *PER_GROUP_NO_BONUS,
+                   "tcrl.use_reverse=false")),
     reference=HOPPER_PAPER, sources=PAPER_PPO)
 # The paper's studies: the default halfcheetah run is their reference, and learning.py's
 # paper-budget PPO runs their source stages.
