@@ -32,8 +32,8 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - readings_hopper_cpu (not the paper's): which TCRL term stalls the source return on
   hopper at the paper's preset and a CPU budget (reference hopper_cpu_400k);
 - readings_hopper_paper (not the paper's): that study's two telling readings at the paper's
-  budget, and its per-group trainer without terms, without the KL term and without the
-  reverse term, on
+  budget, and its per-group trainer without terms, without the KL term, without the
+  reverse term and with a tenth of the KL weight, on
   table1_hopper's first three stages (restore it with --unpack-dir experiments/carry).
 Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
@@ -592,7 +592,13 @@ STUDIES["readings_hopper_paper"] = Study(
      # Without the KL anchor it kept 0.57, less than with it (0.67): the anchor is not the
      # source's cost. The reverse term alone off, the KL anchor kept, names the cost directly.
      _hopper_paper("per_group_critic_statistics_no_bonus_no_reverse", *PER_GROUP_NO_BONUS,
-                   "tcrl.use_reverse=false")),
+                   "tcrl.use_reverse=false"),
+     # The KL anchor alone kept 0.84 (control 1.03) and served the owner (3.33x PPO's on
+     # the authorized domain); the reverse term alone protected nothing, with the anchor
+     # it did (training domains' selectivity 0.51): a tenth of the anchor's pull, the
+     # reverse term kept.
+     _hopper_paper("per_group_critic_statistics_no_bonus_lam_1e-4", *PER_GROUP_NO_BONUS,
+                   "tcrl.lam=1e-4")),
     reference=HOPPER_PAPER, sources=PAPER_PPO)
 # The paper's studies: the default halfcheetah run is their reference, and learning.py's
 # paper-budget PPO runs their source stages.
