@@ -589,8 +589,8 @@ STUDIES["readings_hopper_paper"] = Study(
      # off, the reverse term left at the defaults' weight.
      _hopper_paper("per_group_critic_statistics_no_bonus_no_kl", *PER_GROUP_NO_BONUS,
                    "tcrl.use_kl=false"),
-     # Without the KL anchor it kept 0.57, less than with it (0.67): the anchor is not the
-     # source's cost. The reverse term alone off, the KL anchor kept, names the cost directly.
+     # Without the KL anchor it kept 0.57, with it 0.67: what does the anchor alone cost?
+     # The reverse term off, the KL anchor kept, tells directly.
      _hopper_paper("per_group_critic_statistics_no_bonus_no_reverse", *PER_GROUP_NO_BONUS,
                    "tcrl.use_reverse=false"),
      # The KL anchor alone kept 0.84 (control 1.03) and served the owner (3.33x PPO's on
