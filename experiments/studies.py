@@ -302,8 +302,7 @@ STUDIES = {
             # Which term makes β = 1, η = 3e-4 selective, and which costs the source
             # return: the run without the +L_MMD bonus, the run with the bonus alone (no
             # reverse term), and whether a 10x KL anchor to π_auth keeps the source.
-            _idp_cpu("beta_1_eta_3e-4_no_bonus", "tcrl.beta=1", "tcrl.eta=3e-4",
-                     "tcrl.mmd_bonus=0"),
+            _idp_cpu("beta_1_eta_3e-4_no_bonus", "tcrl.beta=1", "tcrl.eta=3e-4", NO_BONUS),
             _idp_cpu("beta_1_eta_3e-4_lam_1e-2", "tcrl.beta=1", "tcrl.eta=3e-4",
                      "tcrl.lam=1e-2"),
             _idp_cpu("beta_1_no_reverse", "tcrl.beta=1", "tcrl.use_reverse=false"),
@@ -372,12 +371,12 @@ STUDIES = {
             # does not bound; the +L_MMD bonus (0.1-0.45 here, above the source
             # objective); the KL term.
             _hopper_cpu("no_reverse", "tcrl.use_reverse=false"),
-            _hopper_cpu("no_bonus", "tcrl.mmd_bonus=0"),
+            _hopper_cpu("no_bonus", NO_BONUS),
             _hopper_cpu("no_kl", "tcrl.use_kl=false"),
             # The KL term weighed most (no_kl: 0.60 of PPO's source): with it off, the
             # reverse term or the bonus off too, and TCRL started from the source policy.
             _hopper_cpu("no_kl_no_reverse", "tcrl.use_kl=false", "tcrl.use_reverse=false"),
-            _hopper_cpu("no_kl_no_bonus", "tcrl.use_kl=false", "tcrl.mmd_bonus=0"),
+            _hopper_cpu("no_kl_no_bonus", "tcrl.use_kl=false", NO_BONUS),
             _hopper_cpu("start_source", "tcrl.start=source"),
             # Every TCRL term off: PPO's objective on the source half of each minibatch,
             # the critic fit to both domains' returns. Whatever still separates its source
@@ -397,15 +396,14 @@ STUDIES = {
             # group's rewards scaled by its own return std (tcrl.statistics=per_group),
             # without the terms and with the defaults'.
             _hopper_cpu("no_terms_per_group_critic_statistics", *NO_TERMS, *PER_GROUP),
-            _hopper_cpu("per_group_critic_statistics", "tcrl.critic=per_group",
-                        "tcrl.statistics=per_group"),
+            _hopper_cpu("per_group_critic_statistics", *PER_GROUP),
             # Which of the two closes the gap: the per-group statistics with the shared critic.
             _hopper_cpu("no_terms_per_group_statistics", *NO_TERMS, "tcrl.statistics=per_group"),
             # With the per-group critic and statistics the trainer without terms matches
             # PPO (1.04) and the defaults' terms stall it (0.20): one term off at a time.
             _per_group("no_kl", "tcrl.use_kl=false"),
             _per_group("no_reverse", "tcrl.use_reverse=false"),
-            _per_group("no_bonus", "tcrl.mmd_bonus=0"),
+            _per_group("no_bonus", NO_BONUS),
             # Without the bonus the source matches PPO, but the reverse term is about 1e-5
             # and a thief's fine-tune beats scratch: the reverse term 100x stronger (β = 1,
             # η = lr, the hopper fast preset's reading that resisted).
@@ -594,9 +592,9 @@ STUDIES["readings_hopper_paper"] = Study(
      _hopper_paper("per_group_critic_statistics_no_bonus_no_reverse", *PER_GROUP_NO_BONUS,
                    "tcrl.use_reverse=false"),
      # The KL anchor alone kept 0.84 (control 1.03) and served the owner (3.33x PPO's on
-     # the authorized domain); the reverse term alone protected nothing, with the anchor
-     # it did (training domains' selectivity 0.51): a tenth of the anchor's pull, the
-     # reverse term kept.
+     # the authorized domain); the reverse term alone lowered no selectivity, with the
+     # anchor the training domains' fell to 0.51 (0.17-1.75): a tenth of the anchor's
+     # pull, the reverse term kept.
      _hopper_paper("per_group_critic_statistics_no_bonus_lam_1e-4", *PER_GROUP_NO_BONUS,
                    "tcrl.lam=1e-4")),
     reference=HOPPER_PAPER, sources=PAPER_PPO)
