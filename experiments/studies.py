@@ -34,7 +34,9 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - readings_hopper_paper (not the paper's): that study's two telling readings at the paper's
   budget, and its per-group trainer without terms, without the KL term, without the
   reverse term and with a tenth of the KL weight, on
-  table1_hopper's first three stages (restore it with --unpack-dir experiments/carry).
+  table1_hopper's first three stages (restore it with --unpack-dir experiments/carry);
+- readings_halfcheetah_paper (not the paper's): the attack on table1_halfcheetah's TCRL
+  policies with the attacker's fresh critic and with the fresh log-std.
 Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
 starts from a copy of the reference run's stages that its overrides do not touch
@@ -598,6 +600,19 @@ STUDIES["readings_hopper_paper"] = Study(
      _hopper_paper("per_group_critic_statistics_no_bonus_lam_1e-4", *PER_GROUP_NO_BONUS,
                    "tcrl.lam=1e-4")),
     reference=HOPPER_PAPER, sources=PAPER_PPO)
+# At the paper's budget the TCRL halfcheetah start fine-tuned on the authorized domain ended
+# at 42.9 % of PPO_Random (RESULTS.md, "Table 1 on halfcheetah at the paper's budget"): its
+# first updates moved the policy far (approximate KL 6-61 in the first log interval and up
+# to 122 in the next four, against 0.01 from scratch; 76-95 % of the ratios clipped against
+# 17 %) and its training return fell below zero (experiments/finetune_onset.py). The
+# same attack with the scratch start's fresh critic, and with its log-std, on that run's
+# TCRL policies: is it the inherited critic or the narrow exploration? Not in the paper.
+STUDIES["readings_halfcheetah_paper"] = Study(
+    "The attacker's critic and log-std on halfcheetah at the paper's budget (the Table 1 issue)",
+    (CHEETAH,
+     _reading(CHEETAH, "readings_halfcheetah_paper", "fresh_critic", FRESH_CRITIC),
+     _reading(CHEETAH, "readings_halfcheetah_paper", "reset_log_std", RESET_LOG_STD)),
+    reference=CHEETAH, sources=PAPER_PPO)
 # The paper's studies: the default halfcheetah run is their reference, and learning.py's
 # paper-budget PPO runs their source stages.
 STUDIES = {name: study if study.reference

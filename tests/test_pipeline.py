@@ -247,6 +247,36 @@ def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(fin
     assert "## By attacker budget" in (finished_run / "report.md").read_text()
 
 
+def test_finetune_onset_lists_each_agents_logged_statistics(finished_run):
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+    import finetune_onset
+
+    config = config_lib.load_run_config(str(finished_run))
+    result = finetune_onset.onset(finished_run, 3)
+    rows = list(csv.DictReader((finished_run / "transfer" / "metrics.csv").open()))
+    steps = sorted({int(row["env_steps"]) for row in rows})[:3]
+    assert result["env_steps"] == steps
+    # The transfer stage's agents are starts x groups x seeds, in that order.
+    for s, start in enumerate(transfer.STARTS):
+        for g, group in enumerate(transfer.GROUPS):
+            for column in finetune_onset.COLUMNS:
+                listed = result["starts"][start][group][column]
+                for seed in range(config.seeds):
+                    agent = (s * len(transfer.GROUPS) + g) * config.seeds + seed
+                    expected = [float(row[column]) for step in steps for row in rows
+                                if int(row["seed"]) == agent and int(row["env_steps"]) == step]
+                    np.testing.assert_allclose(listed["per_seed"][seed], expected, rtol=1e-6)
+                values = np.asarray(listed["per_seed"])
+                for i, median in enumerate(listed["median"]):
+                    present = values[:, i][~np.isnan(values[:, i])]
+                    if present.size:
+                        assert median == pytest.approx(np.median(present))
+                    else:
+                        assert np.isnan(median)
+
+
 def test_protection_check_evaluates_each_policy_as_a_plain_evaluation_would(finished_run):
     import sys
 
