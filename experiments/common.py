@@ -20,6 +20,23 @@ def write(name: str, payload: dict, out_dir: pathlib.Path | None = None) -> path
     return path
 
 
+def write_with_markdown(name: str, runs: list, markdown, out_dir: pathlib.Path) -> dict:
+    """Write `{"runs", "command", "provenance"}` as `<name>.json` and `markdown` of it as
+    `<name>.md` under `out_dir`, print the Markdown and return the record (the command is
+    the calling script's, as it was started)."""
+    import sys
+
+    record = {"runs": runs,
+              "command": "python experiments/" + pathlib.Path(sys.argv[0]).name + " "
+                         + " ".join(sys.argv[1:]),
+              "provenance": provenance()}
+    write(name, record, out_dir)
+    text = markdown(record)
+    (pathlib.Path(out_dir) / f"{name}.md").write_text(text)
+    print(text)
+    return record
+
+
 def save_figure(fig, path: pathlib.Path) -> None:
     """Lay out, write as PNG and close a matplotlib figure."""
     import matplotlib.pyplot as plt

@@ -105,13 +105,9 @@ def main() -> None:
     for run_dir in runs:
         if not (run_dir / "config.json").exists():
             raise SystemExit(f"--run {run_dir}: not a run folder (no config.json)")
-    result = {"runs": [onset(run_dir, args.intervals) for run_dir in runs],
-              "command": "python experiments/finetune_onset.py " + " ".join(sys.argv[1:]),
-              "provenance": common.provenance()}
-    out = pathlib.Path(args.out)
-    common.write(f"finetune_onset_{args.tag}", result, out)
-    (out / f"finetune_onset_{args.tag}.md").write_text(markdown(result))
-    print(markdown(result))
+    common.write_with_markdown(f"finetune_onset_{args.tag}",
+                               [onset(run_dir, args.intervals) for run_dir in runs],
+                               markdown, pathlib.Path(args.out))
 
 
 if __name__ == "__main__":

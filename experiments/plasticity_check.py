@@ -108,13 +108,8 @@ def main() -> None:
     for run_dir in runs:
         if not (run_dir / "tcrl" / "summary.json").exists():
             raise SystemExit(f"--run {run_dir}: no finished tcrl stage there")
-    result = {"runs": [check_run(run_dir) for run_dir in runs],
-              "command": "python experiments/plasticity_check.py " + " ".join(sys.argv[1:]),
-              "provenance": common.provenance()}
-    out = pathlib.Path(args.out)
-    common.write(f"plasticity_{args.tag}", result, out)
-    (out / f"plasticity_{args.tag}.md").write_text(markdown(result))
-    print(markdown(result))
+    common.write_with_markdown(f"plasticity_{args.tag}", [check_run(run_dir) for run_dir in runs],
+                               markdown, pathlib.Path(args.out))
 
 
 if __name__ == "__main__":
