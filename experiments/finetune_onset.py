@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
+import warnings
 
 import numpy as np
 
@@ -61,10 +62,9 @@ def onset(run_dir: pathlib.Path, intervals: int) -> dict:
 
 def _nan_median(per_seed: np.ndarray) -> np.ndarray:
     """Median over seeds (axis 0) of the values that exist; nan where none does."""
-    present = ~np.isnan(per_seed)
-    filled = np.where(present, per_seed, 0.0)
-    return np.array([np.median(filled[present[:, i], i]) if present[:, i].any() else np.nan
-                     for i in range(per_seed.shape[1])])
+    with warnings.catch_warnings():  # an interval where no seed ended an episode
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(per_seed, axis=0)
 
 
 def markdown(result: dict) -> str:
