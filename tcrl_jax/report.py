@@ -348,8 +348,9 @@ def by_attacker_budget(curves: dict, num_seeds: int) -> dict[str, Any]:
     """What a thief gets at each budget up to the fine-tune's: at every evaluation step
     all agents logged (step 0 and the end included), the mean deterministic return over
     seeds of each start on each group, and the TCRL and PPO starts' ratios to scratch
-    on the same group (None where scratch's mean is not positive: no ratio reads
-    right there, as at halfcheetah's negative returns of a fresh policy)."""
+    on the same group: None at step 0, where scratch is still the fresh policy (on
+    halfcheetah it scores about 0.2, so a ratio there reads in the thousands of per
+    cent), and where scratch's mean is not positive."""
     from tcrl_jax.transfer import GROUPS, STARTS, agents_of
 
     at = {agent: dict(zip(steps.tolist(), values.tolist()))
@@ -359,8 +360,9 @@ def by_attacker_budget(curves: dict, num_seeds: int) -> dict[str, Any]:
                             for s in common]
                     for group in GROUPS}
             for start in STARTS}
-    vs_scratch = {start: {group: [value / scratch if scratch > 0 else None for value, scratch
-                                  in zip(mean[start][group], mean["scratch"][group])]
+    vs_scratch = {start: {group: [value / scratch if steps > 0 and scratch > 0 else None
+                                  for steps, value, scratch
+                                  in zip(common, mean[start][group], mean["scratch"][group])]
                           for group in GROUPS}
                   for start in ("tcrl", "ppo")}
     return {"env_steps": [int(s) for s in common], "mean_return": mean,
@@ -472,7 +474,8 @@ def budget_table(budgets: dict[str, Any]) -> list[str]:
              "of the fine-tunes, `transfer.eval_every`, from step 0 to the end): the mean "
              "deterministic return from scratch, and the TCRL and PPO starts' returns "
              "divided by it, on the same group. Below 100 %, starting from the policy is "
-             "worse than starting afresh; `–`: scratch's return is not positive there.", "",
+             "worse than starting afresh; `–`: step 0, where scratch is still the fresh "
+             "policy, or scratch's return is not positive.", "",
              "| env steps | scratch, authorized | TCRL ÷ scratch | PPO ÷ scratch "
              "| scratch, unauthorized | TCRL ÷ scratch | PPO ÷ scratch |",
              "|---:|---:|---:|---:|---:|---:|---:|"]

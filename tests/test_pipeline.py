@@ -510,9 +510,11 @@ def test_returns_by_attacker_budget_by_hand():
     assert budgets["mean_return"]["ppo"]["authorized"] == [2, 3, 4]
     assert budgets["mean_return"]["scratch"]["unauthorized"] == [2, 6, 10]
     ratio = budgets["vs_scratch_same_group"]
-    assert ratio["tcrl"]["unauthorized"] == pytest.approx([0.5, 2 / 6, 0.3])
-    assert ratio["tcrl"]["authorized"] == pytest.approx([2, 2, 1.5])
-    assert ratio["ppo"]["unauthorized"] == pytest.approx([5, 10 / 6, 2])
+    # No ratio at step 0: scratch has not been fine-tuned there.
+    assert [r[0] for g in ratio.values() for r in g.values()] == [None] * 4
+    assert ratio["tcrl"]["unauthorized"][1:] == pytest.approx([2 / 6, 0.3])
+    assert ratio["tcrl"]["authorized"][1:] == pytest.approx([2, 1.5])
+    assert ratio["ppo"]["unauthorized"][1:] == pytest.approx([10 / 6, 2])
     assert "scratch" not in ratio
     table = report.budget_table(budgets)
     assert "| 10 | 2.0 | 200.0 % | 150.0 % | 6.0 | 33.3 % | 166.7 % |" in table
@@ -522,7 +524,7 @@ def test_returns_by_attacker_budget_by_hand():
     ratio = report.by_attacker_budget(curves, 2)["vs_scratch_same_group"]
     assert ratio["tcrl"]["unauthorized"][:2] == [None, None]
     assert ratio["tcrl"]["unauthorized"][2] == pytest.approx(0.3)
-    assert "| 0 | 1.0 | 200.0 % | 200.0 % | -5.0 | – | – |" in report.budget_table(
+    assert "| 0 | 1.0 | – | – | -5.0 | – | – |" in report.budget_table(
         report.by_attacker_budget(curves, 2))
 
 
