@@ -1,0 +1,104 @@
+"""What the attack gives at each fine-tune budget, from a transfer stage's evaluations,
+finished or stopped: Table 1's ratios to PPO_Random and the ratios to scratch on the
+same group at every evaluation all fine-tunes logged.
+
+    python experiments/attack_by_budget.py --run experiments/runs/<name>/<run folder> \
+        [--run ...] --tag NAME [--out experiments/results]
+
+A finished run's report has the same-group ratios (report.md, "By attacker budget");
+this script also reads a transfer stage that a budget stopped, and adds the ratios to
+PPO_Random (the scratch return averaged over both groups, as Table 1 divides), which
+the paper's goals (authorized ≥ 98.78 %, unauthorized ≤ 50.38 %) are stated in.
+Writes attack_by_budget_<tag>.json and .md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+
+from tcrl_jax import config as config_lib  # noqa: E402
+from tcrl_jax import report  # noqa: E402
+
+RATIOS = ("tcrl_authorized_ratio", "tcrl_unauthorized_ratio",
+          "ppo_authorized_ratio", "ppo_unauthorized_ratio")
+
+
+def by_budget(run_dir: pathlib.Path) -> dict:
+    """`report.by_attacker_budget` of the run's transfer stage, with Table 1's ratios
+    (`report.table1_ratios`) at each of its budgets; None at step 0, where scratch is
+    still the fresh policy, and where PPO_Random is not positive."""
+    config = config_lib.load_run_config(str(run_dir))
+    curves = report.transfer_curves(run_dir)
+    if not curves:
+        raise SystemExit(f"--run {run_dir}: no evaluation in transfer/metrics.csv yet")
+    budgets = report.by_attacker_budget(curves, config.seeds)
+    mean = budgets["mean_return"]
+    table1 = []
+    for i, steps in enumerate(budgets["env_steps"]):
+        returns = {start: {group: values[i] for group, values in groups.items()}
+                   for start, groups in mean.items()}
+        ratios = report.table1_ratios(returns)
+        usable = steps > 0 and ratios["ppo_random"] > 0
+        table1.append({"ppo_random": ratios["ppo_random"],
+                       **{name: ratios[name] if usable else None for name in RATIOS}})
+    return {"run": str(run_dir), "env": config.env.name, "seeds": config.seeds,
+            "attacker": report.attacker_copy(config),
+            "fine_tune_env_steps": config.transfer.budget(config.ppo),
+            **budgets, "table1_ratios": table1}
+
+
+def markdown(result: dict) -> str:
+    def pct(value: float | None) -> str:
+        return "–" if value is None else f"{100 * value:.1f} %"
+
+    lines = []
+    for run in result["runs"]:
+        label = pathlib.Path(run["run"]).parent.name
+        lines += [f"## {label} ({run['env']}, {run['seeds']} seeds)", "",
+                  f"{run['attacker']} Mean deterministic returns over seeds at each "
+                  f"evaluation (fine-tune env steps, of {run['fine_tune_env_steps']:,}); "
+                  "÷ PPO_Random: Table 1's ratio (the paper's goals: authorized ≥ 98.78 %, "
+                  "unauthorized ≤ 50.38 %); ÷ scratch: on the same group.", "",
+                  "| env steps | PPO_Random | TCRL auth. ÷ PPO_Random | TCRL unauth. ÷ "
+                  "PPO_Random | PPO auth. ÷ PPO_Random | PPO unauth. ÷ PPO_Random "
+                  "| TCRL auth. ÷ scratch | TCRL unauth. ÷ scratch |",
+                  "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        same_group = run["vs_scratch_same_group"]["tcrl"]
+        for i, steps in enumerate(run["env_steps"]):
+            ratios = run["table1_ratios"][i]
+            cells = [f"{steps:,}", f"{ratios['ppo_random']:.1f}",
+                     *(pct(ratios[name]) for name in RATIOS),
+                     pct(same_group["authorized"][i]), pct(same_group["unauthorized"][i])]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    where = result["provenance"]
+    lines += [f"Written by `{result['command']}`, commit {where['commit']}, "
+              f"{where['device']}, {where['date']}."]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", action="append", required=True,
+                        help="a run folder whose transfer stage has evaluated")
+    parser.add_argument("--tag", required=True)
+    parser.add_argument("--out", default=str(common.RESULTS))
+    args = parser.parse_args()
+    runs = [pathlib.Path(path) for path in args.run]
+    for run_dir in runs:
+        if not (run_dir / "config.json").exists():
+            raise SystemExit(f"--run {run_dir}: not a run folder (no config.json)")
+    common.write_with_markdown(f"attack_by_budget_{args.tag}",
+                               [by_budget(run_dir) for run_dir in runs],
+                               markdown, pathlib.Path(args.out))
+
+
+if __name__ == "__main__":
+    main()
