@@ -14,7 +14,6 @@ Writes attack_by_budget_<tag>.json and .md.
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 import sys
 
@@ -78,27 +77,17 @@ def markdown(result: dict) -> str:
                      pct(same_group["authorized"][i]), pct(same_group["unauthorized"][i])]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
-    where = result["provenance"]
-    lines += [f"Written by `{result['command']}`, commit {where['commit']}, "
-              f"{where['device']}, {where['date']}."]
+    lines.append(common.written_by(result))
     return "\n".join(lines) + "\n"
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", action="append", required=True,
-                        help="a run folder whose transfer stage has evaluated")
-    parser.add_argument("--tag", required=True)
-    parser.add_argument("--out", default=str(common.RESULTS))
-    args = parser.parse_args()
-    runs = [pathlib.Path(path) for path in args.run]
-    for run_dir in runs:
-        if not (run_dir / "config.json").exists():
-            raise SystemExit(f"--run {run_dir}: not a run folder (no config.json)")
+    args = common.runs_parser(__doc__, "a run folder whose transfer stage has evaluated"
+                              ).parse_args()
+    runs = common.run_folders(args.run, "config.json", "not a run folder (no config.json)")
     common.write_with_markdown(f"attack_by_budget_{args.tag}",
                                [by_budget(run_dir) for run_dir in runs],
                                markdown, pathlib.Path(args.out))
-
 
 if __name__ == "__main__":
     main()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import pathlib
 
 from tcrl_jax.provenance import provenance  # noqa: F401  (experiments import it from here)
@@ -60,3 +61,30 @@ def patch_brax_for_new_jax() -> None:
                               devices[0])
 
     jax.device_put_replicated = device_put_replicated
+
+
+def runs_parser(doc: str, run_help: str) -> argparse.ArgumentParser:
+    """The command line of a script that reads run folders: `--run` (repeatable),
+    `--tag` (names its output) and `--out`; a script adds its own options."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--run", action="append", required=True, help=run_help)
+    parser.add_argument("--tag", required=True)
+    parser.add_argument("--out", default=str(RESULTS))
+    return parser
+
+
+def run_folders(paths: list[str], needs: str, missing: str) -> list[pathlib.Path]:
+    """`paths` as run folders, each checked to hold `needs` (a relative path) before
+    anything is read; otherwise exit naming the folder and what it lacks."""
+    runs = [pathlib.Path(path) for path in paths]
+    for run_dir in runs:
+        if not (run_dir / needs).exists():
+            raise SystemExit(f"--run {run_dir}: {missing}")
+    return runs
+
+
+def written_by(record: dict) -> str:
+    """The closing line of a `write_with_markdown` record's Markdown."""
+    where = record["provenance"]
+    return (f"Written by `{record['command']}`, commit {where['commit']}, "
+            f"{where['device']}, {where['date']}.")

@@ -16,7 +16,6 @@ stage too (its logged intervals). Writes finetune_onset_<tag>.json and .md.
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 import sys
 import warnings
@@ -84,31 +83,21 @@ def markdown(result: dict) -> str:
                                        for v in numbers[column]["median"])
                     lines.append(f"| {start} | {group} | {column} | {cells} |")
         lines.append("")
-    where = result["provenance"]
-    lines += [f"Written by `{result['command']}`, commit {where['commit']}, "
-              f"{where['device']}, {where['date']}."]
+    lines.append(common.written_by(result))
     return "\n".join(lines) + "\n"
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", action="append", required=True,
-                        help="a run folder whose transfer stage has logged")
-    parser.add_argument("--tag", required=True)
+    parser = common.runs_parser(__doc__, "a run folder whose transfer stage has logged")
     parser.add_argument("--intervals", type=int, default=6,
                         help="how many of the first log intervals to list (at least 1)")
-    parser.add_argument("--out", default=str(common.RESULTS))
     args = parser.parse_args()
     if args.intervals < 1:
         raise SystemExit(f"--intervals {args.intervals}: give at least 1")
-    runs = [pathlib.Path(path) for path in args.run]
-    for run_dir in runs:
-        if not (run_dir / "config.json").exists():
-            raise SystemExit(f"--run {run_dir}: not a run folder (no config.json)")
+    runs = common.run_folders(args.run, "config.json", "not a run folder (no config.json)")
     common.write_with_markdown(f"finetune_onset_{args.tag}",
                                [onset(run_dir, args.intervals) for run_dir in runs],
                                markdown, pathlib.Path(args.out))
-
 
 if __name__ == "__main__":
     main()

@@ -16,7 +16,6 @@ Writes plasticity_<tag>.json and .md.
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 import sys
 
@@ -92,25 +91,15 @@ def markdown(result: dict) -> str:
         for name, numbers in run["policies"].items():
             lines.append(f"| {label} | {name} | "
                          + " | ".join(f"{numbers[k]['mean']:.3f}" for k in keys) + " |")
-    where = result["provenance"]
-    lines += ["", f"Written by `{result['command']}`, commit {where['commit']}, "
-              f"{where['device']}, {where['date']}."]
+    lines += ["", common.written_by(result)]
     return "\n".join(lines) + "\n"
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", action="append", required=True, help="a finished run folder")
-    parser.add_argument("--tag", required=True)
-    parser.add_argument("--out", default=str(common.RESULTS))
-    args = parser.parse_args()
-    runs = [pathlib.Path(path) for path in args.run]
-    for run_dir in runs:
-        if not (run_dir / "tcrl" / "summary.json").exists():
-            raise SystemExit(f"--run {run_dir}: no finished tcrl stage there")
+    args = common.runs_parser(__doc__, "a finished run folder").parse_args()
+    runs = common.run_folders(args.run, "tcrl/summary.json", "no finished tcrl stage there")
     common.write_with_markdown(f"plasticity_{args.tag}", [check_run(run_dir) for run_dir in runs],
                                markdown, pathlib.Path(args.out))
-
 
 if __name__ == "__main__":
     main()
