@@ -89,5 +89,6 @@ def main() -> None:
                                [by_budget(run_dir) for run_dir in runs],
                                markdown, pathlib.Path(args.out))
 
+
 if __name__ == "__main__":
     main()

@@ -99,5 +99,6 @@ def main() -> None:
                                [onset(run_dir, args.intervals) for run_dir in runs],
                                markdown, pathlib.Path(args.out))
 
+
 if __name__ == "__main__":
     main()

@@ -101,5 +101,6 @@ def main() -> None:
     common.write_with_markdown(f"plasticity_{args.tag}", [check_run(run_dir) for run_dir in runs],
                                markdown, pathlib.Path(args.out))
 
+
 if __name__ == "__main__":
     main()

@@ -285,14 +285,16 @@ def test_attack_by_budget_ends_at_table1s_ratios(finished_run):
 
     result = attack_by_budget.by_budget(finished_run)
     final = json.loads((finished_run / "report" / "transfer.json").read_text())["ratios_final"]
-    assert result["env_steps"][0] == 0 and result["table1_ratios"][0]["tcrl_authorized_ratio"] is None
+    assert result["env_steps"][0] == 0
+    assert result["table1_ratios"][0]["tcrl_authorized_ratio"] is None
     last = result["table1_ratios"][-1]
     assert last["ppo_random"] == pytest.approx(final["ppo_random"])
     for name in attack_by_budget.RATIOS:
         assert last[name] == pytest.approx(final[name])
     # Each budget's ratio divides that budget's mean returns, as table1_ratios does.
     mean, middle = result["mean_return"], len(result["env_steps"]) // 2
-    random = 0.5 * (mean["scratch"]["authorized"][middle] + mean["scratch"]["unauthorized"][middle])
+    random = 0.5 * (mean["scratch"]["authorized"][middle]
+                    + mean["scratch"]["unauthorized"][middle])
     assert result["table1_ratios"][middle]["tcrl_unauthorized_ratio"] == pytest.approx(
         mean["tcrl"]["unauthorized"][middle] / random)
 
