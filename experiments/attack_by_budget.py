@@ -25,14 +25,15 @@ import common  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax import report  # noqa: E402
 
-RATIOS = ("tcrl_authorized_ratio", "tcrl_unauthorized_ratio",
-          "ppo_authorized_ratio", "ppo_unauthorized_ratio")
+# Table 1's ratios (report.table1_ratios' keys) and the start and group each divides.
+RATIOS = {f"{start}_{group}_ratio": (start, group)
+          for start in ("tcrl", "ppo") for group in ("authorized", "unauthorized")}
 
 
 def by_budget(run_dir: pathlib.Path) -> dict:
     """`report.by_attacker_budget` of the run's transfer stage, with Table 1's ratios
-    (`report.table1_ratios`) at each of its budgets; None at step 0, where scratch is
-    still the fresh policy, and where PPO_Random is not positive."""
+    (`report.table1_ratios`) at each of its budgets, None where `report.ratio_at_budget`
+    gives none for PPO_Random."""
     config = config_lib.load_run_config(str(run_dir))
     curves = report.transfer_curves(run_dir)
     if not curves:
@@ -43,10 +44,10 @@ def by_budget(run_dir: pathlib.Path) -> dict:
     for i, steps in enumerate(budgets["env_steps"]):
         returns = {start: {group: values[i] for group, values in groups.items()}
                    for start, groups in mean.items()}
-        ratios = report.table1_ratios(returns)
-        usable = steps > 0 and ratios["ppo_random"] > 0
-        table1.append({"ppo_random": ratios["ppo_random"],
-                       **{name: ratios[name] if usable else None for name in RATIOS}})
+        random = report.table1_ratios(returns)["ppo_random"]
+        table1.append({"ppo_random": random,
+                       **{name: report.ratio_at_budget(steps, returns[start][group], random)
+                          for name, (start, group) in RATIOS.items()}})
     return {"run": str(run_dir), "env": config.env.name, "seeds": config.seeds,
             "attacker": report.attacker_copy(config),
             "fine_tune_env_steps": config.transfer.budget(config.ppo),
@@ -54,9 +55,7 @@ def by_budget(run_dir: pathlib.Path) -> dict:
 
 
 def markdown(result: dict) -> str:
-    def pct(value: float | None) -> str:
-        return "–" if value is None else f"{100 * value:.1f} %"
-
+    pct = report.percent
     lines = []
     for run in result["runs"]:
         label = pathlib.Path(run["run"]).parent.name

@@ -344,13 +344,24 @@ def transfer_curves(run_dir: pathlib.Path) -> dict[int, tuple[np.ndarray, np.nda
             for agent, (steps, values) in curves.items()}
 
 
+def ratio_at_budget(steps: int, value: float, base: float) -> float | None:
+    """`value / base` at an attacker budget of `steps` env steps; None at step 0, where
+    the scratch start in `base` is still the fresh policy (on halfcheetah it scores about
+    0.2, so a ratio there reads in the thousands of per cent), and where `base` is not
+    positive."""
+    return value / base if steps > 0 and base > 0 else None
+
+
+def percent(value: float | None) -> str:
+    """A ratio as a budget table's cell; `–` where `ratio_at_budget` gave none."""
+    return "–" if value is None else f"{100 * value:.1f} %"
+
+
 def by_attacker_budget(curves: dict, num_seeds: int) -> dict[str, Any]:
     """What a thief gets at each budget up to the fine-tune's: at every evaluation step
     all agents logged (step 0 and the end included), the mean deterministic return over
     seeds of each start on each group, and the TCRL and PPO starts' ratios to scratch
-    on the same group: None at step 0, where scratch is still the fresh policy (on
-    halfcheetah it scores about 0.2, so a ratio there reads in the thousands of per
-    cent), and where scratch's mean is not positive."""
+    on the same group (`ratio_at_budget`)."""
     from tcrl_jax.transfer import GROUPS, STARTS, agents_of
 
     at = {agent: dict(zip(steps.tolist(), values.tolist()))
@@ -360,8 +371,7 @@ def by_attacker_budget(curves: dict, num_seeds: int) -> dict[str, Any]:
                             for s in common]
                     for group in GROUPS}
             for start in STARTS}
-    vs_scratch = {start: {group: [value / scratch if steps > 0 and scratch > 0 else None
-                                  for steps, value, scratch
+    vs_scratch = {start: {group: [ratio_at_budget(steps, value, scratch) for steps, value, scratch
                                   in zip(common, mean[start][group], mean["scratch"][group])]
                           for group in GROUPS}
                   for start in ("tcrl", "ppo")}
@@ -465,10 +475,6 @@ def _plot_transfer(config: config_lib.Config, run_dir: pathlib.Path, path: pathl
 def budget_table(budgets: dict[str, Any]) -> list[str]:
     """report.md's section on `by_attacker_budget`."""
     mean, ratio = budgets["mean_return"], budgets["vs_scratch_same_group"]
-
-    def pct(value: float | None) -> str:
-        return "–" if value is None else f"{100 * value:.1f} %"
-
     lines = ["## By attacker budget", "",
              "What a thief has after each number of fine-tune env steps (every evaluation "
              "of the fine-tunes, `transfer.eval_every`, from step 0 to the end): the mean "
@@ -483,7 +489,7 @@ def budget_table(budgets: dict[str, Any]) -> list[str]:
         cells = [f"{steps:,}"]
         for group in ("authorized", "unauthorized"):
             cells += [f"{mean['scratch'][group][i]:.1f}",
-                      *(pct(ratio[start][group][i]) for start in ("tcrl", "ppo"))]
+                      *(percent(ratio[start][group][i]) for start in ("tcrl", "ppo"))]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
