@@ -13,7 +13,9 @@ of their own, so that they cost no program of their own. A stage folder
 with a `summary.json` is finished; one with checkpoints resumes from the latest,
 dropping metrics rows logged after it, so a resumed run writes what an
 uninterrupted one would. A stop asked for by a signal (`stopping.py`) ends the stage
-after the chunk in flight, with a checkpoint of its step.
+after the chunk in flight, with a checkpoint of its step; the last chunk's checkpoint
+is written before the stage's final evaluations end, so a kill during them loses no
+training either.
 """
 
 from __future__ import annotations
@@ -463,18 +465,24 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             if evaluated:
                 evaluating[step] = state.policy()
                 evaluator.start(evaluating[step], jax.random.fold_in(eval_key, step), step)
-            if last:  # every row logged before the stage ends
-                evaluator.flush()
             waiting.append((step, rows, evaluated))
             results.update(evaluator.completed())
             log_ready()
             evaluating = {s: p for s, p in evaluating.items()
                           if any(s == w[0] for w in waiting)}
+            # The last checkpoint too is written before the evaluations in flight end:
+            # finishing them is a program of its own (on an H200, a kill 30 s after the
+            # halfcheetah transfer's last chunk lost 160K steps of 18 fine-tunes).
             if last or signum or Schedule._crossed(schedule.checkpoint_every, before, step):
                 ckpts.save(step, state.replace(**not_saved),
                            *_unlogged_record(waiting, evaluating))
             if signum:  # its checkpoint is written: the stop loses nothing
                 raise stopping.Stopped(name, step, signum)
+        # Every row logged before the stage ends: the evaluations still in flight (or
+        # those a resume from the last checkpoint started again) run to their end.
+        evaluator.flush()
+        results.update(evaluator.completed())
+        log_ready()
     finally:
         progress.close()
         logger.close()

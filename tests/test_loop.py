@@ -484,10 +484,11 @@ def test_evaluations_alongside_training_equal_separate_ones(tmp_path):
     assert alongside["evaluations"] == separate["evaluations"]
     assert len(alongside["evaluations"]) == 4
     # Due every 128 steps, each written at its step: 128's row comes in at 384 (its
-    # evaluation two calls later), so the checkpoints before hold the rows not logged.
+    # evaluation two calls later), so the checkpoints hold the rows not logged; the
+    # last too, written before the evaluations of 384 and 512 are run to their end.
     assert saved == [(128, [], [128]), (256, [], [128, 256]),
                      (384, [128, 128], [256, 384]),
-                     (512, [s for s in (128, 256, 384, 512) for _ in range(2)], None)]
+                     (512, [128, 128, 256, 256], [384, 512])]
 
 
 def test_a_resume_evaluates_again_the_rows_its_checkpoint_kept(tmp_path, monkeypatch):
@@ -677,3 +678,30 @@ def test_collects_between_syncs_follow_the_evaluations_down_to_one_collect():
     assert loop.collects_between_syncs(1024, 4096, 256) == 4
     assert loop.collects_between_syncs(1024, 512, 256) == 2
     assert loop.collects_between_syncs(1024, 100, 256) == 1
+
+
+def test_a_kill_during_the_final_evaluations_loses_no_training(tmp_path, monkeypatch):
+    """The last chunk's checkpoint holds its rows and the evaluations still in flight: a
+    resume runs those to their end without training a step again."""
+    through = run(tmp_path / "through", num_seeds=2, alongside=True)
+    stopped = tmp_path / "stopped"
+
+    def killed(self):
+        raise KeyboardInterrupt("simulated kill")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(loop.EvaluationsAlongside, "flush", killed)
+        with pytest.raises(KeyboardInterrupt):
+            run(stopped, num_seeds=2, alongside=True)
+    ckpts = checkpoint.Checkpoints(stopped, meta(2))
+    assert ckpts.latest_step() == CONFIG.total_env_steps
+    assert ckpts.restore_unlogged(CONFIG.total_env_steps)["evaluated"]
+    ckpts.close()
+    trained = []
+    original = loop.train_chunk_alongside
+    monkeypatch.setattr(loop, "train_chunk_alongside",
+                        lambda *args, **kwargs: trained.append(1) or original(*args, **kwargs))
+    resumed = run(stopped, num_seeds=2, alongside=True)
+    assert trained == []
+    assert read_rows(stopped) == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
