@@ -238,6 +238,10 @@ class Config:
     # checkpoints folder, seed `init_from_seed` of it: a fine-tune.
     init_from: str = ""
     init_from_seed: int = 0
+    # Start that fine-tune with a fresh policy's log-std (ppo.init_log_std) instead of the
+    # trained one: a TCRL policy's small trained log-std makes PPO's first updates on an
+    # authorized domain unstable (docs/method.md, "What resists").
+    init_from_reset_log_std: bool = False
     # Env steps per jitted call between host syncs (progress, metrics, logs):
     # 12 collects of 2,048, so that 3M steps are 122 equal calls (one compile).
     steps_per_log: int = 24576
@@ -371,6 +375,9 @@ class Config:
                               "domain must change at least one parameter")
         if self.init_from:
             self._check_init_from()
+        elif self.init_from_reset_log_std:
+            raise ConfigError("init_from_reset_log_std=true resets the log-std of the policy "
+                              "a fine-tune starts from: give init_from=DIR too")
         if self.algo == "tcrl":
             self._check_tcrl()
         return self
@@ -386,7 +393,8 @@ class Config:
             raise ConfigError(f"env=maze runs the whole DQN pipeline (algo=tcrl), not "
                               f"algo={self.algo}")
         defaults = Config()
-        for key in ("init_from", "domains.unauthorized", "stage", "env.line_search_iterations"):
+        for key in ("init_from", "init_from_reset_log_std", "domains.unauthorized", "stage",
+                    "env.line_search_iterations"):
             section, _, name = key.rpartition(".")
             value, default = (getattr(getattr(c, section) if section else c, name)
                               for c in (self, defaults))

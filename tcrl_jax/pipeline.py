@@ -27,7 +27,7 @@ import numpy as np
 
 from tcrl_jax import checkpoint, loop, randomization, sharding
 from tcrl_jax import config as config_lib
-from tcrl_jax.agents.ppo import PPO, PPOConfig
+from tcrl_jax.agents.ppo import PPO, PPOConfig, with_log_std
 from tcrl_jax.envs import batched, physics
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.tcrl.trainer import TCRL, authorized_data, draw_authorized_states
@@ -66,12 +66,15 @@ def run_dir_for(config: config_lib.Config) -> pathlib.Path:
 
 
 def starting_policy(config: config_lib.Config, ppo: PPO) -> dict | None:
-    """`init_from`'s policy, copied to every seed; None for a fresh start."""
+    """`init_from`'s policy, copied to every seed (with `init_from_reset_log_std`, its
+    log-std set to `ppo.init_log_std`); None for a fresh start."""
     if not config.init_from:
         return None
     policies = checkpoint.load_policy(config.init_from, ppo.policy_template(),
                                       config.checkpoint_meta())
     one = jax.tree.map(lambda x: x[config.init_from_seed], policies)
+    if config.init_from_reset_log_std:
+        one = with_log_std(one, config.ppo.init_log_std)
     return loop.broadcast_seeds(one, config.seeds)
 
 

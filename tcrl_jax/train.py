@@ -31,6 +31,7 @@ USAGE = """usage: python -m tcrl_jax.train [key=value ...]
   resume=DIR        continue the run in DIR (its saved configuration)
   stage=NAME        with resume=: run only that stage (those before it finished)
   init_from=DIR     start from the policy in a run or checkpoint folder
+                    (init_from_reset_log_std=true: with a fresh policy's log-std)
   SECTION.FIELD=V   any field; allowed keys:
 {keys}
 """

@@ -26,7 +26,7 @@ import numpy as np
 
 from tcrl_jax import checkpoint, loop, randomization
 from tcrl_jax import config as config_lib
-from tcrl_jax.agents.ppo import PPO
+from tcrl_jax.agents.ppo import PPO, with_log_std
 from tcrl_jax.envs import domains as domains_lib
 from tcrl_jax.logging import record_or_reuse_json
 
@@ -81,14 +81,12 @@ def agent_envs(config: config_lib.Config, targets: dict) -> tuple[loop.PerSeed, 
 def thiefs_copy(trained: dict, scratch: dict, settings: config_lib.TransferConfig) -> dict:
     """`trained` (policies, seed axis first) with what the thief replaces taken from
     `scratch`: the critic (`attacker_critic=fresh`), the actor's log-std (`reset_log_std`)."""
-    params = dict(trained["params"])
+    copy = trained
     if settings.attacker_critic == "fresh":
-        params["critic"] = scratch["params"]["critic"]
+        copy = {**copy, "params": {**copy["params"], "critic": scratch["params"]["critic"]}}
     if settings.reset_log_std:
-        log_std = scratch["params"]["actor"]["params"]["log_std"]
-        params["actor"] = {**params["actor"],
-                           "params": {**params["actor"]["params"], "log_std": log_std}}
-    return {**trained, "params": params}
+        copy = with_log_std(copy, scratch["params"]["actor"]["params"]["log_std"])
+    return copy
 
 
 def trained_policies(config: config_lib.Config, run_dir: pathlib.Path,

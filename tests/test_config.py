@@ -110,6 +110,7 @@ def test_every_preset_is_a_valid_configuration_of_every_robot_and_algo():
     (["matmul_precision=tf32"], "matmul_precision='tf32'; allowed: \\['default', 'high', "
      "'highest'\\]"),
     (["init_from=/nonexistent/run"], "no checkpoint found at /nonexistent/run"),
+    (["init_from_reset_log_std=true"], "give init_from=DIR too"),
     (["distributed.num_processes=2"], "coordinator='' \\(one process\\): give "
      "distributed.coordinator=HOST:PORT"),
     (["distributed.coordinator=auto", "distributed.process_id=1"], "found by jax"),

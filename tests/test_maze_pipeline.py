@@ -100,6 +100,7 @@ def test_a_damaged_authorized_dataset_is_refused_before_the_run_folder_is_touche
     (["env=maze", "dqn.gamma=1.5"], r"dqn.gamma=1.5 must be in \[0, 1\]"),
     (["env=maze", "maze.dataset_epsilon=2"], "maze.dataset_epsilon=2.0 must be in"),
     (["env=maze", "init_from=runs/x"], "init_from is for the MuJoCo robots"),
+    (["env=maze", "init_from_reset_log_std=true"], "init_from_reset_log_std is for the MuJoCo"),
     (["env=maze", "env.line_search_iterations=8"], "env.line_search_iterations is for the "
                                                     "MuJoCo robots"),
 ])

@@ -406,6 +406,26 @@ def test_its_checkpoints_refuse_a_fine_tune_they_do_not_fit(finished_run):
         config_lib.parse_overrides([f"env={ROBOT}", "init_from_seed=2", *start])
 
 
+def test_a_fine_tune_resets_only_its_starting_policys_log_std_when_asked(finished_run):
+    from tcrl_jax.agents.ppo import PPO, with_log_std
+
+    start = [f"env={ROBOT}", f"init_from={finished_run}", "algo=ppo", "seeds=2",
+             "init_from_seed=1"]
+    kept, reset = (config_lib.parse_overrides(start + extra)
+                   for extra in ([], ["init_from_reset_log_std=true"]))
+    meta = kept.checkpoint_meta()
+    ppo = PPO(kept.ppo, meta.observation_size, meta.action_size, kept.env.num_source_envs)
+    kept_policy, reset_policy = (pipeline.starting_policy(c, ppo) for c in (kept, reset))
+    log_std = lambda policy: np.asarray(policy["params"]["actor"]["params"]["log_std"])  # noqa: E731
+    np.testing.assert_array_equal(log_std(reset_policy),
+                                  np.full_like(log_std(kept_policy), kept.ppo.init_log_std))
+    assert not np.any(log_std(kept_policy) == kept.ppo.init_log_std)  # trained
+    without = lambda policy: with_log_std(policy, 0.0)  # noqa: E731
+    for a, b in zip(jax.tree.leaves(without(kept_policy)), jax.tree.leaves(without(reset_policy)),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_a_rerun_skips_finished_stages_and_stage_runs_one(finished_run, capsys):
     before = (finished_run / "source" / "metrics.csv").read_text()
     assert train.main([f"resume={finished_run}"]) == 0

@@ -131,6 +131,17 @@ def clipped_surrogate(log_prob, old_log_prob, advantage, clip_eps: float):
     return jnp.minimum(ratio * advantage, clipped * advantage).mean(), ratio
 
 
+def with_log_std(policy: dict, log_std) -> dict:
+    """`policy` (any leading axes) with its actor's log-std set to `log_std`, broadcast
+    to its shape; every other leaf kept: trained weights with a fresh start's exploration."""
+    params = policy["params"]
+    actor = params["actor"]["params"]
+    fresh = jnp.broadcast_to(jnp.asarray(log_std, actor["log_std"].dtype),
+                             actor["log_std"].shape)
+    return {**policy, "params": {**params, "actor": {**params["actor"],
+                                                     "params": {**actor, "log_std": fresh}}}}
+
+
 class PPO(Trainer):
     """PPO for one environment layout: networks, optimizer and the pure step."""
 
