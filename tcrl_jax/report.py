@@ -379,11 +379,28 @@ def by_attacker_budget(curves: dict, num_seeds: int) -> dict[str, Any]:
             "vs_scratch_same_group": vs_scratch}
 
 
+def best_returns(curves: dict, num_seeds: int) -> tuple[dict, dict]:
+    """What a thief who keeps his best copy gets: per start and group, each seed's
+    highest evaluation along its fine-tune (step 0, the copy as it is, included where
+    recorded), as (means over seeds, per-seed lists). On ant at the paper's budget every
+    fine-tune lowers the trained starts, so the final return understates it."""
+    from tcrl_jax.transfer import GROUPS, STARTS, agents_of
+
+    per_seed = {start: {group: [float(np.max(curves[a][1]))
+                                for a in agents_of(start, group, num_seeds)]
+                        for group in GROUPS}
+                for start in STARTS}
+    mean = {start: {group: float(np.mean(values)) for group, values in groups.items()}
+            for start, groups in per_seed.items()}
+    return mean, per_seed
+
+
 def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
     """Per start and group: the deterministic evaluation return before the fine-tune
-    (where recorded), at its end and per step of it (the area under `transfer_curves`),
-    as means over seeds and per seed; Table 1's ratios from the last two; and the
-    returns and ratios to scratch at every attacker budget (`by_attacker_budget`)."""
+    (where recorded), at its end, per step of it (the area under `transfer_curves`) and
+    at its best (`best_returns`), as means over seeds and per seed; Table 1's ratios
+    from the last three; and the returns and ratios to scratch at every attacker budget
+    (`by_attacker_budget`)."""
     from tcrl_jax.transfer import GROUPS, STARTS, agents_of
 
     final: dict[str, dict[str, float]] = {}
@@ -392,6 +409,7 @@ def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
     per_seed: dict[str, dict[str, Any]] = {}
     curves = transfer_curves(run_dir)
     from_zero = all(steps[0] == 0 for steps, _ in curves.values())
+    best, best_per_seed = best_returns(curves, num_seeds)
     for start in STARTS:
         final[start], area[start], before[start], per_seed[start] = {}, {}, {}, {}
         for group in GROUPS:
@@ -399,13 +417,15 @@ def transfer_results(run_dir: pathlib.Path, num_seeds: int) -> dict[str, Any]:
             finals = [float(curves[a][1][-1]) for a in agents]
             areas = [area_per_step(*curves[a]) for a in agents]
             final[start][group], area[start][group] = float(np.mean(finals)), float(np.mean(areas))
-            per_seed[start][group] = {"final": finals, "area_per_step": areas}
+            per_seed[start][group] = {"final": finals, "area_per_step": areas,
+                                      "best": best_per_seed[start][group]}
             if from_zero:
                 starts = [float(curves[a][1][0]) for a in agents]
                 before[start][group] = float(np.mean(starts))
                 per_seed[start][group]["before_finetune"] = starts
-    results = {"final_return": final, "area_per_step": area, "per_seed": per_seed,
-               "ratios_final": table1_ratios(final), "ratios_area": table1_ratios(area),
+    results = {"final_return": final, "area_per_step": area, "best_return": best,
+               "per_seed": per_seed, "ratios_final": table1_ratios(final),
+               "ratios_area": table1_ratios(area), "ratios_best": table1_ratios(best),
                "area_from_step_0": from_zero,
                "by_attacker_budget": by_attacker_budget(curves, num_seeds)}
     if from_zero:
@@ -556,22 +576,29 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
         lines.append("")
     lines += [
         "## Table 1", "",
-        "| | final return | ratio | area per step | ratio |", "|---|---:|---:|---:|---:|"]
-    final, area = results["final_return"], results["area_per_step"]
-    rf, ra = results["ratios_final"], results["ratios_area"]
-    lines.append(f"| PPO_Random | {rf['ppo_random']:.1f} | | {ra['ppo_random']:.1f} | |")
+        "| | final return | ratio | area per step | ratio | best | ratio |",
+        "|---|---:|---:|---:|---:|---:|---:|"]
+    columns = [(results[returns], results[ratios]) for returns, ratios in (
+        ("final_return", "ratios_final"), ("area_per_step", "ratios_area"),
+        ("best_return", "ratios_best"))]
+    lines.append("| PPO_Random | " + " | ".join(f"{r['ppo_random']:.1f} |"
+                                                for _, r in columns) + " |")
     for start, label in (("tcrl", "TCRL"), ("ppo", "PPO")):
         for group, short in (("authorized", "Auth"), ("unauthorized", "Unauth")):
             key = f"{start}_{group}_ratio"
-            lines.append(f"| {label}_Trans_{short} | {final[start][group]:.1f} | {pct(rf[key])} "
-                         f"| {area[start][group]:.1f} | {pct(ra[key])} |")
+            lines.append(f"| {label}_Trans_{short} | " + " | ".join(
+                f"{returns[start][group]:.1f} | {pct(r[key])}" for returns, r in columns) + " |")
+    rf = results["ratios_final"]
     lines += ["", "Ratios divide by PPO_Random, the from-scratch return averaged over both "
               "groups (the paper's Table 1). Against the from-scratch return on the same "
               f"group: TCRL authorized {pct(rf['tcrl_authorized_vs_scratch_same_group'])}, "
               f"unauthorized {pct(rf['tcrl_unauthorized_vs_scratch_same_group'])} (final). "
               "The area per step is the mean of the evaluation curve over the fine-tune, "
-              + ("from step 0." if results["area_from_step_0"] else
-                 "from its first evaluation (this run has no step-0 evaluation)."), ""]
+              + ("from step 0" if results["area_from_step_0"] else
+                 "from its first evaluation (this run has no step-0 evaluation)")
+              + "; the best, each seed's highest evaluation along it"
+              + (", step 0 included" if results["area_from_step_0"] else "")
+              + " (a thief who keeps his best copy), averaged over seeds.", ""]
     lines += budget_table(results["by_attacker_budget"])
     lines += ["", *stage_table(results["stages"])]
     _publish(run_dir, lines)

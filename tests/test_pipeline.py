@@ -236,6 +236,8 @@ def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(fin
                 np.testing.assert_array_equal(steps[1:], logged[agent][0])
                 assert results["per_seed"][start][group]["area_per_step"][seed] == \
                     pytest.approx(report.area_per_step(steps, values))
+                assert results["per_seed"][start][group]["best"][seed] == \
+                    pytest.approx(values.max())
     # The last attacker budget is the fine-tune's end: Table 1's same-group ratios.
     last = {g: r[-1] for g, r in results["by_attacker_budget"]["vs_scratch_same_group"]
             ["tcrl"].items()}
@@ -243,6 +245,9 @@ def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(fin
         results["ratios_final"]["tcrl_unauthorized_vs_scratch_same_group"])
     assert last["authorized"] == pytest.approx(
         results["ratios_final"]["tcrl_authorized_vs_scratch_same_group"])
+    assert results["ratios_best"] == report.table1_ratios(results["best_return"])
+    assert "| final return | ratio | area per step | ratio | best | ratio |" in \
+        (finished_run / "report.md").read_text()
     assert "Before any fine-tuning" in (finished_run / "report.md").read_text()
     assert "## By attacker budget" in (finished_run / "report.md").read_text()
 
@@ -568,6 +573,29 @@ def test_returns_by_attacker_budget_by_hand():
     assert ratio["tcrl"]["unauthorized"][2] == pytest.approx(0.3)
     assert "| 0 | 1.0 | – | – | -5.0 | – | – |" in report.budget_table(
         report.by_attacker_budget(curves, 2))
+
+
+def test_the_thiefs_best_copy_by_hand():
+    """Each seed's highest evaluation, step 0 (the copy as it is) included, then the mean."""
+    steps = np.array([0.0, 10.0, 20.0])
+    values = {("ppo", "authorized"): [(5, 2, 3), (3, 4, 1)],
+              ("ppo", "unauthorized"): [(10, 10, 10), (10, 10, 30)],
+              ("tcrl", "authorized"): [(2, 4, 6), (9, 4, 6)],
+              ("tcrl", "unauthorized"): [(8, 1, 1), (1, 3, 2)],
+              ("scratch", "authorized"): [(0, 2, 4), (0, 6, 4)],
+              ("scratch", "unauthorized"): [(0, 4, 10), (0, 8, 6)]}
+    curves = {}
+    for (start, group), per_seed in values.items():
+        for agent, seed_values in zip(transfer.agents_of(start, group, 2), per_seed):
+            curves[agent] = (steps, np.array(seed_values, float))
+    mean, per_seed = report.best_returns(curves, 2)
+    assert per_seed["tcrl"]["unauthorized"] == [8, 3]
+    assert per_seed["ppo"]["authorized"] == [5, 4]
+    assert mean["tcrl"]["authorized"] == 7.5 and mean["scratch"]["authorized"] == 5
+    assert mean["scratch"]["unauthorized"] == 9 and mean["tcrl"]["unauthorized"] == 5.5
+    ratios = report.table1_ratios(mean)
+    assert ratios["tcrl_unauthorized_ratio"] == pytest.approx(5.5 / 7)
+    assert ratios["tcrl_unauthorized_vs_scratch_same_group"] == pytest.approx(5.5 / 9)
 
 
 def test_area_per_step_by_hand():
