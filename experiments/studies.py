@@ -36,7 +36,9 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
   reverse term and with a tenth of the KL weight, on
   table1_hopper's first three stages (restore it with --unpack-dir experiments/carry);
 - readings_halfcheetah_paper (not the paper's): the attack on table1_halfcheetah's TCRL
-  policies with the attacker's fresh critic and with the fresh log-std.
+  policies with the attacker's fresh critic and with the fresh log-std;
+- attacks_hopper_paper, attacks_ant_paper (not the paper's): the same two attacks on
+  table1_hopper's and table1_ant's TCRL policies.
 Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
 starts from a copy of the reference run's stages that its overrides do not touch
@@ -607,12 +609,23 @@ STUDIES["readings_hopper_paper"] = Study(
 # 17 %) and its training return fell below zero (experiments/finetune_onset.py). The
 # same attack with the scratch start's fresh critic, and with its log-std, on that run's
 # TCRL policies: is it the inherited critic or the narrow exploration? Not in the paper.
-STUDIES["readings_halfcheetah_paper"] = Study(
-    "The attacker's critic and log-std on halfcheetah at the paper's budget (the Table 1 issue)",
-    (CHEETAH,
-     _reading(CHEETAH, "readings_halfcheetah_paper", "fresh_critic", FRESH_CRITIC),
-     _reading(CHEETAH, "readings_halfcheetah_paper", "reset_log_std", RESET_LOG_STD)),
-    reference=CHEETAH, sources=PAPER_PPO)
+def _attacks(reference: Run, study: str) -> Study:
+    """`reference`'s TCRL policies attacked with the scratch start's fresh critic, and
+    with its log-std: each run shares every stage but the transfer stage with it."""
+    return Study(f"The attacker's critic and log-std on {reference.env} at the paper's budget "
+                 "(the Table 1 issue)",
+                 (reference, _reading(reference, study, "fresh_critic", FRESH_CRITIC),
+                  _reading(reference, study, "reset_log_std", RESET_LOG_STD)),
+                 reference=reference, sources=PAPER_PPO)
+
+
+STUDIES["readings_halfcheetah_paper"] = _attacks(CHEETAH, "readings_halfcheetah_paper")
+# On halfcheetah the thief got the most with a fresh critic (56.4 % of PPO_Random on the
+# unauthorized targets at the end) or the log-std reset (59.9 % by each seed's best copy),
+# where the default attack gave 34.7 % (RESULTS.md, "Table 1 on three robots at the paper's
+# budget"): do these attacks change the hopper and ant rows too? Not in the paper.
+STUDIES["attacks_hopper_paper"] = _attacks(TABLE1[1], "attacks_hopper_paper")
+STUDIES["attacks_ant_paper"] = _attacks(TABLE1[2], "attacks_ant_paper")
 # The paper's studies: the default halfcheetah run is their reference, and learning.py's
 # paper-budget PPO runs their source stages.
 STUDIES = {name: study if study.reference

@@ -25,7 +25,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11 + 1 + 6 + 2
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11 + 1 + 6 + 2 + 2 + 2
 
 
 def test_halved_perturbation_halves_each_range():
@@ -118,8 +118,9 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
     # A study with its own reference: the overrides it shares with it are not its own.
     readings = ("readings_hopper_fast", "readings_idp_cpu", "readings_hopper_cpu",
                 "readings_hopper_paper")
+    attacks = ("readings_halfcheetah_paper", "attacks_hopper_paper", "attacks_ant_paper")
     fast = studies.STUDIES["tables_halfcheetah_fast"]
-    own = (*readings, "tables_halfcheetah_fast", "table1_fast")
+    own = (*readings, *attacks[1:], "tables_halfcheetah_fast", "table1_fast")
     assert all(studies.STUDIES[name].reference == studies.CHEETAH
                for name in studies.STUDIES if name not in own)
     # The paper tables at preset=fast share with the fast reference what the paper
@@ -138,6 +139,14 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
                    and not any(o.startswith(("domains.unauthorized=", "ppo."))
                                for o in run.overrides))
         assert studies.shared_stages(study.runs[1]) == ()  # not a halfcheetah variant
+    # An attack reading takes every stage of its Table 1 run but the transfer stage.
+    for name, robot in zip(attacks, ("halfcheetah", "hopper", "ant")):
+        study = studies.STUDIES[name]
+        assert study.reference == study.runs[0] == runs[f"table1_{robot}"]
+        assert [studies.shared_stages(run, study.reference) for run in study.runs[1:]] == [
+            (*three, "tcrl")] * 2
+        assert {o for run in study.runs[1:] for o in run.overrides} - set(
+            study.reference.overrides) == {studies.FRESH_CRITIC, studies.RESET_LOG_STD}
     # Fewer unauthorized domains take a run's screening (its first accepted ones), more
     # do not; another number of environments per domain reaches the TCRL stage.
     sixteen = runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_3_hidden_256_"
