@@ -765,6 +765,7 @@ def ours(run: Run, results: pathlib.Path) -> dict | None:
         return None
     raw = json.loads(path.read_text())
     final, ratios = raw["final_return"], raw["ratios_final"]
+    best = raw.get("ratios_best", {})  # reports since 35fe459: the thief's best copy
     return {"ppo_random": ratios["ppo_random"],
             "tcrl_authorized": final["tcrl"]["authorized"],
             "tcrl_unauthorized": final["tcrl"]["unauthorized"],
@@ -772,6 +773,8 @@ def ours(run: Run, results: pathlib.Path) -> dict | None:
             "tcrl_authorized_ratio": ratios["tcrl_authorized_ratio"],
             "tcrl_unauthorized_ratio": ratios["tcrl_unauthorized_ratio"],
             "ppo_unauthorized_ratio": ratios["ppo_unauthorized_ratio"],
+            "tcrl_authorized_best_ratio": best.get("tcrl_authorized_ratio"),
+            "tcrl_unauthorized_best_ratio": best.get("tcrl_unauthorized_ratio"),
             "source_tcrl_over_ppo": raw["source_return"]["tcrl"] / raw["source_return"]["ppo"],
             "seeds": raw["seeds"], **ran_with(raw)}
 
@@ -809,6 +812,10 @@ def table(study_name: str, results: pathlib.Path) -> dict:
         mean = {k: sum(m[k] for m in measured) / len(measured)
                 for k in ("tcrl_authorized_ratio", "tcrl_unauthorized_ratio",
                           "source_tcrl_over_ppo")}
+        if all(m["tcrl_authorized_best_ratio"] is not None for m in measured):
+            mean.update({k: sum(m[k] for m in measured) / len(measured)
+                         for k in ("tcrl_authorized_best_ratio",
+                                   "tcrl_unauthorized_best_ratio")})
         out["mean"] = {"ours": mean, "paper": PAPER_MEAN_RATIOS}
         out["goals"] = {
             "authorized_ratio_at_least_paper": mean["tcrl_authorized_ratio"] >= 0.9878,
@@ -831,12 +838,14 @@ def markdown(result: dict) -> str:
             ("ppo_unauthorized", False))
     lines = [f"# {result['title']}", "",
              "Final deterministic returns of the TCRL policy fine-tuned on the authorized and "
-             "unauthorized targets (ratios to PPO_Random), ours / the paper's; `–`: not "
+             "unauthorized targets (ratios to PPO_Random), ours / the paper's; the best "
+             "copy: each seed's highest evaluation along the fine-tune, ours only; `–`: not "
              f"reported or not run yet. Written {result['written']} by "
              f"`python experiments/studies.py table {result['study']}`.", "",
              "| run | overrides | " + " | ".join(k for k, _ in keys)
-             + " | TCRL/PPO source | seeds, commit, device, date |",
-             "|---|---|" + "---:|" * (len(keys) + 1) + "---|"]
+             + " | TCRL best copy, auth. / unauth. | TCRL/PPO source "
+             "| seeds, commit, device, date |",
+             "|---|---|" + "---:|" * (len(keys) + 2) + "---|"]
     for row in result["rows"]:
         mine, paper = row["ours"] or {}, row["paper"]
         cells = [f"{_cell(mine.get(k), r)} / {_cell(paper.get(k), r)}" for k, r in keys]
@@ -847,9 +856,11 @@ def markdown(result: dict) -> str:
                      f"collected in results/{row['run']}/")
         else:
             where = "missing: not run yet"
+        best = " / ".join(_cell(mine.get(f"tcrl_{group}_best_ratio"), True)
+                          for group in ("authorized", "unauthorized"))
         lines.append(f"| {row['run']} | {' '.join(row['overrides']) or 'defaults'} | "
-                     + " | ".join(cells) + f" | {_cell(mine.get('source_tcrl_over_ppo'), True)}"
-                     f" | {where} |")
+                     + " | ".join(cells) + f" | {best}"
+                     f" | {_cell(mine.get('source_tcrl_over_ppo'), True)} | {where} |")
     if "mean" in result:
         ours_mean, paper_mean = result["mean"]["ours"], result["mean"]["paper"]
         lines += ["", f"Mean authorized ratio {_cell(ours_mean['tcrl_authorized_ratio'], True)} "
@@ -858,6 +869,12 @@ def markdown(result: dict) -> str:
                   f"(paper {_cell(paper_mean['tcrl_unauthorized_ratio'], True)}); goals: "
                   + ", ".join(f"{k} {'met' if v else 'missed'}"
                               for k, v in result["goals"].items()) + "."]
+        if "tcrl_authorized_best_ratio" in ours_mean:
+            lines.append(
+                "By each seed's best copy along the fine-tune (step 0, the copy as it is, "
+                "included; the reports' Table 1): mean authorized ratio "
+                f"{_cell(ours_mean['tcrl_authorized_best_ratio'], True)}, mean unauthorized "
+                f"ratio {_cell(ours_mean['tcrl_unauthorized_best_ratio'], True)}.")
     return "\n".join(lines)
 
 

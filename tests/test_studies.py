@@ -4,6 +4,7 @@ table puts a run's numbers beside the paper's (hand-made transfer.json files).""
 import dataclasses
 import json
 import pathlib
+import shutil
 import sys
 
 import pytest
@@ -36,17 +37,22 @@ def test_halved_perturbation_halves_each_range():
 
 
 def _report(results: pathlib.Path, name: str, auth: float, unauth: float, scratch: dict,
-            source: dict) -> None:
+            source: dict, best: tuple[float, float] | None = None) -> None:
+    """A report/transfer.json; `best`, the TCRL start's best-copy ratios (reports since
+    35fe459), or none (reports before)."""
     random = 0.5 * (scratch["authorized"] + scratch["unauthorized"])
     final = {"tcrl": {"authorized": auth, "unauthorized": unauth},
              "ppo": {"authorized": 10.0, "unauthorized": 20.0}, "scratch": scratch}
     ratios = {"ppo_random": random, "tcrl_authorized_ratio": auth / random,
               "tcrl_unauthorized_ratio": unauth / random, "ppo_unauthorized_ratio": 20 / random}
+    raw = {"final_return": final, "ratios_final": ratios, "source_return": source, "seeds": 3,
+           "provenance": {"commit": "abc", "device": "gpu", "date": "d"}}
+    if best:
+        raw["ratios_best"] = {"tcrl_authorized_ratio": best[0],
+                              "tcrl_unauthorized_ratio": best[1]}
     path = results / name / "report" / "transfer.json"
     path.parent.mkdir(parents=True)
-    path.write_text(json.dumps({"final_return": final, "ratios_final": ratios,
-                                "source_return": source, "seeds": 3,
-                                "provenance": {"commit": "abc", "device": "gpu", "date": "d"}}))
+    path.write_text(json.dumps(raw))
 
 
 def test_table1_means_and_goals_from_hand_values(tmp_path):
@@ -67,9 +73,20 @@ def test_table1_means_and_goals_from_hand_values(tmp_path):
     assert studies.table("table1", tmp_path)["rows"][1]["collected"] == list(studies.STAGES[:4])
     assert ("missing: no report yet, stages source, authorized, randomization, tcrl collected "
             "in results/table1_hopper/") in (tmp_path / "study_table1.md").read_text()
-    _report(tmp_path, "table1_hopper", 190, 100, scratch, {"ppo": 100, "tcrl": 96})
-    _report(tmp_path, "table1_ant", 200, 60, scratch, {"ppo": 100, "tcrl": 90})
+    _report(tmp_path, "table1_hopper", 190, 100, scratch, {"ppo": 100, "tcrl": 96},
+            best=(1.2, 0.6))
+    _report(tmp_path, "table1_ant", 200, 60, scratch, {"ppo": 100, "tcrl": 90}, best=(0.9, 0.3))
+    # One report from before the best copy was kept: no mean of it.
+    assert "tcrl_authorized_best_ratio" not in studies.table("table1", tmp_path)["mean"]["ours"]
+    assert "| 120.00 % / 60.00 % |" in (tmp_path / "study_table1.md").read_text()
+    shutil.rmtree(tmp_path / "table1_halfcheetah")
+    _report(tmp_path, "table1_halfcheetah", 210, 80, scratch, {"ppo": 100, "tcrl": 97},
+            best=(1.5, 0.3))
     result = studies.table("table1", tmp_path)
+    assert result["mean"]["ours"]["tcrl_authorized_best_ratio"] == pytest.approx(1.2)
+    assert result["mean"]["ours"]["tcrl_unauthorized_best_ratio"] == pytest.approx(0.4)
+    assert "mean authorized ratio 120.00 %, mean unauthorized ratio 40.00 %" in \
+        (tmp_path / "study_table1.md").read_text()
     mean = result["mean"]["ours"]
     assert mean["tcrl_authorized_ratio"] == pytest.approx((1.05 + 0.95 + 1.0) / 3)
     assert mean["tcrl_unauthorized_ratio"] == pytest.approx((0.4 + 0.5 + 0.3) / 3)
