@@ -14,8 +14,8 @@ with a `summary.json` is finished; one with checkpoints resumes from the latest,
 dropping metrics rows logged after it, so a resumed run writes what an
 uninterrupted one would. A stop asked for by a signal (`stopping.py`) ends the stage
 after the chunk in flight, with a checkpoint of its step; the last chunk's checkpoint
-is written before the stage's final evaluations end, so a kill during them loses no
-training either.
+is written before the stage's final evaluations run (on their own or alongside), so a
+kill during them loses no training either.
 """
 
 from __future__ import annotations
@@ -464,16 +464,21 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
             evaluated = last or Schedule._crossed(schedule.eval_every, before, step)
             if evaluated:
                 evaluating[step] = state.policy()
-                evaluator.start(evaluating[step], jax.random.fold_in(eval_key, step), step)
             waiting.append((step, rows, evaluated))
+            if last:
+                # Written before the stage's last evaluations run (on their own, or those
+                # in flight to their end: programs of their own; on an H200 a kill 30 s
+                # after halfcheetah's last transfer chunk lost 160K steps of 18 fine-tunes).
+                ckpts.save(step, state.replace(**not_saved),
+                           *_unlogged_record(waiting, evaluating))
+            if evaluated:
+                evaluator.start(evaluating[step], jax.random.fold_in(eval_key, step), step)
             results.update(evaluator.completed())
             log_ready()
             evaluating = {s: p for s, p in evaluating.items()
                           if any(s == w[0] for w in waiting)}
-            # The last checkpoint too is written before the evaluations in flight end:
-            # finishing them is a program of its own (on an H200, a kill 30 s after the
-            # halfcheetah transfer's last chunk lost 160K steps of 18 fine-tunes).
-            if last or signum or Schedule._crossed(schedule.checkpoint_every, before, step):
+            if signum or not last and Schedule._crossed(schedule.checkpoint_every, before,
+                                                        step):
                 ckpts.save(step, state.replace(**not_saved),
                            *_unlogged_record(waiting, evaluating))
             if signum:  # its checkpoint is written: the stop loses nothing

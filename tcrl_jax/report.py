@@ -598,7 +598,8 @@ def write_transfer_report(config: config_lib.Config, run_dir: pathlib.Path) -> d
                  "from its first evaluation (this run has no step-0 evaluation)")
               + "; the best, each seed's highest evaluation along it"
               + (", step 0 included" if results["area_from_step_0"] else "")
-              + " (a thief who keeps his best copy), averaged over seeds.", ""]
+              + " (a thief who keeps his best copy), averaged over seeds: the best of noisy "
+              "evaluations, optimistic for every start alike.", ""]
     lines += budget_table(results["by_attacker_budget"])
     lines += ["", *stage_table(results["stages"])]
     _publish(run_dir, lines)

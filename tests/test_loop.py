@@ -485,10 +485,11 @@ def test_evaluations_alongside_training_equal_separate_ones(tmp_path):
     assert len(alongside["evaluations"]) == 4
     # Due every 128 steps, each written at its step: 128's row comes in at 384 (its
     # evaluation two calls later), so the checkpoints hold the rows not logged; the
-    # last too, written before the evaluations of 384 and 512 are run to their end.
+    # last is written before its chunk's results are collected and its own evaluation
+    # starts, so it holds 256's, 384's and 512's.
     assert saved == [(128, [], [128]), (256, [], [128, 256]),
                      (384, [128, 128], [256, 384]),
-                     (512, [128, 128, 256, 256], [384, 512])]
+                     (512, [128, 128], [256, 384, 512])]
 
 
 def test_a_resume_evaluates_again_the_rows_its_checkpoint_kept(tmp_path, monkeypatch):
@@ -680,28 +681,43 @@ def test_collects_between_syncs_follow_the_evaluations_down_to_one_collect():
     assert loop.collects_between_syncs(1024, 100, 256) == 1
 
 
-def test_a_kill_during_the_final_evaluations_loses_no_training(tmp_path, monkeypatch):
-    """The last chunk's checkpoint holds its rows and the evaluations still in flight: a
-    resume runs those to their end without training a step again."""
-    through = run(tmp_path / "through", num_seeds=2, alongside=True)
+@pytest.mark.parametrize("alongside", [False, True])
+def test_a_kill_during_the_final_evaluations_loses_no_training(tmp_path, monkeypatch,
+                                                               alongside):
+    """The last chunk's checkpoint is written before its evaluations run (on their own, or
+    those in flight to their end) and holds its rows: a resume evaluates them without
+    training a step again."""
+    through = run(tmp_path / "through", num_seeds=2, alongside=alongside)
     stopped = tmp_path / "stopped"
+    last = CONFIG.total_env_steps
+    if alongside:
+        patched, name = loop.EvaluationsAlongside, "flush"
 
-    def killed(self):
-        raise KeyboardInterrupt("simulated kill")
+        def killed(self):
+            raise KeyboardInterrupt("simulated kill")
+    else:
+        patched, name = loop.SeparateEvaluations, "start"
+        original_start = loop.SeparateEvaluations.start
+
+        def killed(self, policy, key, step):
+            if step == last:
+                raise KeyboardInterrupt("simulated kill")
+            original_start(self, policy, key, step)
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(loop.EvaluationsAlongside, "flush", killed)
+        patch.setattr(patched, name, killed)
         with pytest.raises(KeyboardInterrupt):
-            run(stopped, num_seeds=2, alongside=True)
+            run(stopped, num_seeds=2, alongside=alongside)
     ckpts = checkpoint.Checkpoints(stopped, meta(2))
-    assert ckpts.latest_step() == CONFIG.total_env_steps
-    assert ckpts.restore_unlogged(CONFIG.total_env_steps)["evaluated"]
+    assert ckpts.latest_step() == last
+    assert last in ckpts.restore_unlogged(last)["evaluated"]
     ckpts.close()
     trained = []
-    original = loop.train_chunk_alongside
-    monkeypatch.setattr(loop, "train_chunk_alongside",
+    chunk = "train_chunk_alongside" if alongside else "train_chunk"
+    original = getattr(loop, chunk)
+    monkeypatch.setattr(loop, chunk,
                         lambda *args, **kwargs: trained.append(1) or original(*args, **kwargs))
-    resumed = run(stopped, num_seeds=2, alongside=True)
+    resumed = run(stopped, num_seeds=2, alongside=alongside)
     assert trained == []
     assert read_rows(stopped) == read_rows(tmp_path / "through")
     assert resumed["evaluations"] == through["evaluations"]

@@ -245,7 +245,10 @@ def test_each_start_is_evaluated_before_its_fine_tune_as_step_0_of_its_curve(fin
         results["ratios_final"]["tcrl_unauthorized_vs_scratch_same_group"])
     assert last["authorized"] == pytest.approx(
         results["ratios_final"]["tcrl_authorized_vs_scratch_same_group"])
-    assert results["ratios_best"] == report.table1_ratios(results["best_return"])
+    best, best_ratios = results["best_return"], results["ratios_best"]
+    assert best_ratios["tcrl_unauthorized_ratio"] == pytest.approx(
+        2 * best["tcrl"]["unauthorized"]
+        / (best["scratch"]["authorized"] + best["scratch"]["unauthorized"]))
     assert "| final return | ratio | area per step | ratio | best | ratio |" in \
         (finished_run / "report.md").read_text()
     assert "Before any fine-tuning" in (finished_run / "report.md").read_text()
