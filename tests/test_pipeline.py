@@ -541,19 +541,26 @@ def test_table1_ratios_by_hand():
     assert ratios["tcrl_unauthorized_vs_scratch_same_group"] == pytest.approx(0.6)
 
 
-def test_returns_by_attacker_budget_by_hand():
-    # Two seeds; every agent evaluated at 0, 10 and 20 env steps, agent 0 also at 5.
-    steps = np.array([0.0, 10.0, 20.0])
-    values = {("ppo", "authorized"): [(1, 2, 3), (3, 4, 5)],
-              ("ppo", "unauthorized"): [(10, 10, 10), (10, 10, 30)],
-              ("tcrl", "authorized"): [(2, 4, 6), (2, 4, 6)],
-              ("tcrl", "unauthorized"): [(1, 1, 1), (1, 3, 5)],
-              ("scratch", "authorized"): [(1, 2, 4), (1, 2, 4)],
-              ("scratch", "unauthorized"): [(2, 4, 10), (2, 8, 10)]}
+def curves_by_hand(values: dict) -> dict:
+    """Transfer curves of two seeds from values[(start, group)] = one tuple per seed of its
+    evaluations at 0, 10 and 20 env steps."""
     curves = {}
     for (start, group), per_seed in values.items():
         for agent, seed_values in zip(transfer.agents_of(start, group, 2), per_seed):
-            curves[agent] = (steps, np.array(seed_values, float))
+            curves[agent] = (np.array([0.0, 10.0, 20.0]), np.array(seed_values, float))
+    return curves
+
+
+def test_returns_by_attacker_budget_by_hand():
+    # Two seeds; every agent evaluated at 0, 10 and 20 env steps, agent 0 also at 5.
+    steps = np.array([0.0, 10.0, 20.0])
+    curves = curves_by_hand({
+        ("ppo", "authorized"): [(1, 2, 3), (3, 4, 5)],
+        ("ppo", "unauthorized"): [(10, 10, 10), (10, 10, 30)],
+        ("tcrl", "authorized"): [(2, 4, 6), (2, 4, 6)],
+        ("tcrl", "unauthorized"): [(1, 1, 1), (1, 3, 5)],
+        ("scratch", "authorized"): [(1, 2, 4), (1, 2, 4)],
+        ("scratch", "unauthorized"): [(2, 4, 10), (2, 8, 10)]})
     curves[0] = (np.array([0.0, 5.0, 10.0, 20.0]), np.array([1.0, 9.0, 2.0, 3.0]))
     budgets = report.by_attacker_budget(curves, 2)
     assert budgets["env_steps"] == [0, 10, 20]  # the steps every agent logged
@@ -580,17 +587,13 @@ def test_returns_by_attacker_budget_by_hand():
 
 def test_the_thiefs_best_copy_by_hand():
     """Each seed's highest evaluation, step 0 (the copy as it is) included, then the mean."""
-    steps = np.array([0.0, 10.0, 20.0])
-    values = {("ppo", "authorized"): [(5, 2, 3), (3, 4, 1)],
-              ("ppo", "unauthorized"): [(10, 10, 10), (10, 10, 30)],
-              ("tcrl", "authorized"): [(2, 4, 6), (9, 4, 6)],
-              ("tcrl", "unauthorized"): [(8, 1, 1), (1, 3, 2)],
-              ("scratch", "authorized"): [(0, 2, 4), (0, 6, 4)],
-              ("scratch", "unauthorized"): [(0, 4, 10), (0, 8, 6)]}
-    curves = {}
-    for (start, group), per_seed in values.items():
-        for agent, seed_values in zip(transfer.agents_of(start, group, 2), per_seed):
-            curves[agent] = (steps, np.array(seed_values, float))
+    curves = curves_by_hand({
+        ("ppo", "authorized"): [(5, 2, 3), (3, 4, 1)],
+        ("ppo", "unauthorized"): [(10, 10, 10), (10, 10, 30)],
+        ("tcrl", "authorized"): [(2, 4, 6), (9, 4, 6)],
+        ("tcrl", "unauthorized"): [(8, 1, 1), (1, 3, 2)],
+        ("scratch", "authorized"): [(0, 2, 4), (0, 6, 4)],
+        ("scratch", "unauthorized"): [(0, 4, 10), (0, 8, 6)]})
     mean, per_seed = report.best_returns(curves, 2)
     assert per_seed["tcrl"]["unauthorized"] == [8, 3]
     assert per_seed["ppo"]["authorized"] == [5, 4]
