@@ -128,9 +128,10 @@ def _left_out(run_dir: pathlib.Path) -> set[pathlib.Path]:
     reference run is carried on its own, and `unpack` copies them back); of each
     stage's checkpoints, every step but the latest, saves a kill left unfinished
     (orbax's temporary folders) and, of a finished stage (its summary.json written),
-    the training state. A finished stage never resumes and later stages read its policy
-    alone; its training state holds every environment's physics (about 4.7 KB per hopper
-    environment), which would make the archive hundreds of MB."""
+    the training state and the rows its last checkpoint kept unlogged (logged since).
+    A finished stage never resumes and later stages read its policy alone; its training
+    state holds every environment's physics (about 4.7 KB per hopper environment), which
+    would make the archive hundreds of MB."""
     left_out = {run_dir / stage for stage in shared_from(run_dir)[1]}
     left_out |= set(run_dir.glob("*.copying"))  # a copy a kill stopped: redone on unpacking
     for checkpoints in run_dir.rglob("checkpoints"):
@@ -139,7 +140,8 @@ def _left_out(run_dir: pathlib.Path) -> set[pathlib.Path]:
         finished = (checkpoints.parent / loop.SUMMARY).exists()
         for item in checkpoints.iterdir():
             if item == latest and finished:
-                left_out.add(item / "state")
+                left_out |= {item / name for name in ("state", checkpoint.UNLOGGED,
+                                                      checkpoint.UNLOGGED_POLICIES)}
             elif item != latest and item.name != checkpoint.META:
                 left_out.add(item)
     return left_out

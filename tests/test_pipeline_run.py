@@ -48,7 +48,10 @@ def test_packed_run_keeps_the_latest_checkpoints_and_finished_stages_policies(
     _stage(run_dir / "tcrl")
     (run_dir / "tcrl" / "summary.json").unlink()  # as if stopped after its last checkpoint
     (run_dir / "config.json").write_text(json.dumps({"env": {"name": "hopper"}}))
-    assert _steps(run_dir / "source") == {192: {"state", "policy"}, 256: {"state", "policy"}}
+    # The last checkpoint is written before the final evaluation: it keeps that row.
+    unlogged = {checkpoint.UNLOGGED, checkpoint.UNLOGGED_POLICIES}
+    assert _steps(run_dir / "source") == {192: {"state", "policy"},
+                                          256: {"state", "policy", *unlogged}}
     ppo = PPO(CONFIG, 2, 1, ENV.num_envs)
     policy_before = checkpoint.load_policy(run_dir / "source", ppo.policy_template())
     template = jax.eval_shape(lambda k: loop.init_seeds(ppo, ENV, k), loop.keys_for_seeds(0, 2)[0])
@@ -88,7 +91,8 @@ def test_packed_run_keeps_the_latest_checkpoints_and_finished_stages_policies(
     assert sorted(p.name for p in runs.iterdir()) == ["study"]  # no half-unpacked folder
     assert not unfinished_save.exists()
     assert _steps(run_dir / "source") == {256: {"policy"}}
-    assert _steps(run_dir / "tcrl") == {256: {"state", "policy"}}
+    # An unfinished stage resumes from its latest checkpoint whole.
+    assert _steps(run_dir / "tcrl") == {256: {"state", "policy", *unlogged}}
     assert (run_dir / "source" / "summary.json").exists()
     assert (run_dir / "source" / "metrics.csv").exists()
     policy_after = checkpoint.load_policy(run_dir / "source", ppo.policy_template())
