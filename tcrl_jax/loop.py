@@ -425,6 +425,10 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
     else:
         evaluator = SeparateEvaluations(trainer, eval_env)
 
+    def save(step: int, state) -> None:
+        """A checkpoint of `state` at `step`, with the rows not logged yet."""
+        ckpts.save(step, state.replace(**not_saved), *_unlogged_record(waiting, evaluating))
+
     def log_ready() -> None:
         """Log the waiting rows up to the first whose evaluation is still in progress."""
         while waiting and (not waiting[0][2] or waiting[0][0] in results):
@@ -469,18 +473,16 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
                 # Written before the stage's last evaluations run (on their own, or those
                 # in flight to their end: programs of their own; on an H200 a kill 30 s
                 # after halfcheetah's last transfer chunk lost 160K steps of 18 fine-tunes).
-                ckpts.save(step, state.replace(**not_saved),
-                           *_unlogged_record(waiting, evaluating))
+                save(step, state)
             if evaluated:
                 evaluator.start(evaluating[step], jax.random.fold_in(eval_key, step), step)
             results.update(evaluator.completed())
             log_ready()
             evaluating = {s: p for s, p in evaluating.items()
                           if any(s == w[0] for w in waiting)}
-            if signum or not last and Schedule._crossed(schedule.checkpoint_every, before,
-                                                        step):
-                ckpts.save(step, state.replace(**not_saved),
-                           *_unlogged_record(waiting, evaluating))
+            if signum or (not last and Schedule._crossed(schedule.checkpoint_every, before,
+                                                         step)):
+                save(step, state)
             if signum:  # its checkpoint is written: the stop loses nothing
                 raise stopping.Stopped(name, step, signum)
         # Every row logged before the stage ends: the evaluations still in flight (or
