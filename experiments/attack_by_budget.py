@@ -30,6 +30,13 @@ RATIOS = {f"{start}_{group}_ratio": (start, group)
           for start in ("tcrl", "ppo") for group in ("authorized", "unauthorized")}
 
 
+def run_label(run_dir: pathlib.Path, config: config_lib.Config) -> str:
+    """The study run's name: the folder above a trainer's run folder (`runs/<name>/<env>-
+    <algo>-seed...`), or a collected copy's own name (`results/<name>`)."""
+    trainers = run_dir.name.startswith(f"{config.env.name}-{config.algo}-seed")
+    return run_dir.parent.name if trainers else run_dir.name
+
+
 def by_budget(run_dir: pathlib.Path) -> dict:
     """`report.by_attacker_budget` of the run's transfer stage, with Table 1's ratios
     (`report.table1_ratios`) at each of its budgets, None where `report.ratio_at_budget`
@@ -48,7 +55,8 @@ def by_budget(run_dir: pathlib.Path) -> dict:
         table1.append({"ppo_random": random,
                        **{name: report.ratio_at_budget(steps, returns[start][group], random)
                           for name, (start, group) in RATIOS.items()}})
-    return {"run": str(run_dir), "env": config.env.name, "seeds": config.seeds,
+    return {"run": str(run_dir), "label": run_label(run_dir, config),
+            "env": config.env.name, "seeds": config.seeds,
             "attacker": report.attacker_copy(config),
             "fine_tune_env_steps": config.transfer.budget(config.ppo),
             **budgets, "table1_ratios": table1}
@@ -58,8 +66,7 @@ def markdown(result: dict) -> str:
     pct = report.percent
     lines = []
     for run in result["runs"]:
-        label = pathlib.Path(run["run"]).parent.name
-        lines += [f"## {label} ({run['env']}, {run['seeds']} seeds)", "",
+        lines += [f"## {run['label']} ({run['env']}, {run['seeds']} seeds)", "",
                   f"{run['attacker']} Mean deterministic returns over seeds at each "
                   f"evaluation (fine-tune env steps, of {run['fine_tune_env_steps']:,}); "
                   "÷ PPO_Random: Table 1's ratio (the paper's goals: authorized ≥ 98.78 %, "

@@ -285,7 +285,7 @@ def test_finetune_onset_lists_each_agents_logged_statistics(finished_run):
                         assert np.isnan(median)
 
 
-def test_attack_by_budget_ends_at_table1s_ratios(finished_run):
+def test_attack_by_budget_ends_at_table1s_ratios(finished_run, tmp_path):
     import sys
 
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
@@ -299,6 +299,14 @@ def test_attack_by_budget_ends_at_table1s_ratios(finished_run):
     assert last["ppo_random"] == pytest.approx(final["ppo_random"])
     for name in attack_by_budget.RATIOS:
         assert last[name] == pytest.approx(final[name])
+    assert result["label"] == finished_run.parent.name
+    # A collected copy (results/<name>, without checkpoints) gives the same numbers under
+    # its own name.
+    collected = tmp_path / "some_study_run"
+    shutil.copytree(finished_run, collected, ignore=shutil.ignore_patterns("checkpoints"))
+    copy = attack_by_budget.by_budget(collected)
+    assert copy["label"] == "some_study_run"
+    assert copy["table1_ratios"] == result["table1_ratios"]
     # Each budget's ratio divides that budget's mean returns, as table1_ratios does.
     mean, middle = result["mean_return"], len(result["env_steps"]) // 2
     random = 0.5 * (mean["scratch"]["authorized"][middle]
