@@ -214,7 +214,9 @@ def unpack(name: str, carried: pathlib.Path) -> None:
 
 # Seconds before the budget's end at which the run is asked to stop (SIGTERM): it
 # finishes the compiled chunk in flight and checkpoints that step (tcrl_jax/stopping.py).
-# Past the budget it is killed, and resumes from its last checkpoint.
+# Past the budget it is killed, and resumes from its last checkpoint. A GPU's chunk takes
+# seconds; a 2-core CPU's, with an evaluation in flight, can take minutes
+# (--stop-notice-s).
 STOP_NOTICE_S = 30
 
 
@@ -236,11 +238,25 @@ def run_within(argv: list[str], budget_s: float,
         return "killed", child.wait()
 
 
-def _train(command: list[str], budget_s: float) -> bool:
-    """`python -m tcrl_jax.train <command>` for at most `budget_s` seconds; True if it
-    finished with status 0."""
+def add_stop_notice(parser: argparse.ArgumentParser) -> None:
+    """The --stop-notice-s option of the scripts that advance runs within a budget."""
+    def seconds(text: str) -> float:
+        value = float(text)
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"{text!r}: seconds > 0 wanted")
+        return value
+    parser.add_argument("--stop-notice-s", type=seconds, default=STOP_NOTICE_S,
+                        help="seconds before the budget's end at which a run is asked to "
+                        "stop and checkpoint (default %(default)s; at most half the budget; "
+                        "more on a CPU, whose chunk in flight can take minutes)")
+
+
+def _train(command: list[str], budget_s: float, notice_s: float = STOP_NOTICE_S) -> bool:
+    """`python -m tcrl_jax.train <command>` for at most `budget_s` seconds, asked to stop
+    `notice_s` before the end; True if it finished with status 0."""
     print("# python -m tcrl_jax.train " + " ".join(command), flush=True)
-    how, status = run_within([sys.executable, "-m", "tcrl_jax.train", *command], budget_s)
+    how, status = run_within([sys.executable, "-m", "tcrl_jax.train", *command], budget_s,
+                             notice_s)
     if how == "finished":
         print(f"# train exited with status {status}")
         return status == 0
@@ -266,8 +282,9 @@ def pending_stages(run_dir: pathlib.Path, until: str = "") -> list[str]:
 
 
 def advance(name: str, env: str, overrides: list[str], budget_s: float,
-            tar: str = "", until: str = "") -> bool:
-    """Start or resume run `name` for at most `budget_s` seconds: all its stages, or,
+            tar: str = "", until: str = "", notice_s: float = STOP_NOTICE_S) -> bool:
+    """Start or resume run `name` for at most `budget_s` seconds (asked to stop `notice_s`
+    before the end): all its stages, or,
     with `until`, the unfinished ones up to that stage, one `stage=` call each (a
     started run: a study variant, whose first stages were copied from another run).
     Collects its report and numbers once it (or `until`) has finished; packs its folder
@@ -278,18 +295,19 @@ def advance(name: str, env: str, overrides: list[str], budget_s: float,
         raise SystemExit(f"{RUNS / name} holds no run: --until {until} advances a started "
                          "run (run without it first)")
     if run_dir is None:
-        _train([f"env={env}", f"run_root={RUNS / name}", *overrides], budget_s)
+        _train([f"env={env}", f"run_root={RUNS / name}", *overrides], budget_s, notice_s)
     else:
         saved = json.loads((run_dir / "config.json").read_text())
         if saved["env"]["name"] != env:
             raise SystemExit(f"{run_dir} is a run of env={saved['env']['name']}, not {env}")
         # Its saved configuration holds the overrides.
         if not until:
-            _train([f"resume={run_dir}"], budget_s)
+            _train([f"resume={run_dir}"], budget_s, notice_s)
         while until and (pending := pending_stages(run_dir, until)):
             left = deadline - time.monotonic()
             # A stage started with seconds left would only be killed.
-            if left < 30 or not _train([f"resume={run_dir}", f"stage={pending[0]}"], left):
+            if left < 30 or not _train([f"resume={run_dir}", f"stage={pending[0]}"], left,
+                                       notice_s):
                 break
     run_dir = run_folder(name)
     finished = run_dir is not None and not pending_stages(run_dir, until)
@@ -331,6 +349,7 @@ def main() -> None:
                         help="overrides, as `python -m tcrl_jax.train` takes them")
     parser.add_argument("--budget-s", type=float, default=540,
                         help="seconds this call may take; a stopped run resumes next time")
+    add_stop_notice(parser)
     parser.add_argument("--tar", default="", help="pack the run folder into this .tgz")
     parser.add_argument("--unpack", default="",
                         help="first restore the run folder from this --tar archive (or its parts)")
@@ -339,7 +358,8 @@ def main() -> None:
         unpack(args.name, pathlib.Path(args.unpack))
     if args.set and run_folder(args.name) is not None:
         check_saved_overrides(run_folder(args.name), args.env, args.set)
-    advance(args.name, args.env, args.set, args.budget_s, args.tar)
+    advance(args.name, args.env, args.set, args.budget_s, args.tar,
+            notice_s=args.stop_notice_s)
 
 
 if __name__ == "__main__":

@@ -600,7 +600,12 @@ STUDIES["readings_hopper_paper"] = Study(
      # anchor the training domains' fell to 0.51 (0.17-1.75): a tenth of the anchor's
      # pull, the reverse term kept.
      _hopper_paper("per_group_critic_statistics_no_bonus_lam_1e-4", *PER_GROUP_NO_BONUS,
-                   "tcrl.lam=1e-4")),
+                   "tcrl.lam=1e-4"),
+     # A tenth of the pull gave the most selective policy on fresh targets (0.55,
+     # 0.32-0.98) and lost the owner's side (1.05x PPO's on the authorized domain, 3.16x
+     # at 1e-3): the point between the two.
+     _hopper_paper("per_group_critic_statistics_no_bonus_lam_3e-4", *PER_GROUP_NO_BONUS,
+                   "tcrl.lam=3e-4")),
     reference=HOPPER_PAPER, sources=PAPER_PPO)
 # At the paper's budget the TCRL halfcheetah start fine-tuned on the authorized domain ended
 # at 42.9 % of PPO_Random (RESULTS.md, "Table 1 on halfcheetah at the paper's budget"): its
@@ -884,6 +889,7 @@ def main() -> None:
     parser.add_argument("study", nargs="?", default="", help=f"one of {', '.join(STUDIES)}")
     parser.add_argument("--budget-s", type=float, default=540,
                         help="seconds `run` may take; a run it stops resumes next time")
+    pipeline_run.add_stop_notice(parser)
     parser.add_argument("--tar-dir", default="",
                         help="pack each run folder `run` touched into DIR/<name>.tgz")
     parser.add_argument("--unpack-dir", default="",
@@ -943,7 +949,7 @@ def main() -> None:
                 pipeline_run.complete_shared(started)
             start_from_nearest(run, tuple(args.set), study_bases(study))
             if not pipeline_run.advance(run.name, run.env, [*run.overrides, *args.set], left,
-                                        tar, args.until):
+                                        tar, args.until, args.stop_notice_s):
                 break  # stopped by the budget: the next call resumes this run
         print(markdown(table(args.study, results)))
     else:

@@ -1,6 +1,7 @@
 """experiments/pipeline_run.py: a run folder packed for the next device call keeps what
 resuming needs and drops what it does not, in parts that are put back together."""
 
+import argparse
 import json
 import pathlib
 import shutil
@@ -251,6 +252,22 @@ def test_a_run_is_asked_to_stop_before_its_budget_and_killed_at_its_end(child, h
     assert time.monotonic() - started < 10
 
 
+def test_the_stop_notice_reaches_each_train_call_and_must_be_positive(monkeypatch, tmp_path):
+    notices = []
+    monkeypatch.setattr(pipeline_run, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(pipeline_run, "run_within",
+                        lambda argv, budget_s, notice_s: notices.append(notice_s) or ("killed", -9))
+    assert not pipeline_run.advance("fresh", "hopper", [], 600, notice_s=150)
+    assert not pipeline_run.advance("fresh", "hopper", [], 600)
+    assert notices == [150, pipeline_run.STOP_NOTICE_S]
+    parser = argparse.ArgumentParser()
+    pipeline_run.add_stop_notice(parser)
+    assert parser.parse_args(["--stop-notice-s", "120"]).stop_notice_s == 120
+    for bad in ("0", "-5"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--stop-notice-s", bad])
+
+
 @pytest.mark.parametrize("how, status, finished", [
     ("finished", 0, True), ("finished", 2, False),
     # The stop request came as its last stage ended: train exits 0, nothing to resume.
@@ -259,6 +276,7 @@ def test_a_run_is_asked_to_stop_before_its_budget_and_killed_at_its_end(child, h
 ])
 def test_a_train_that_ends_its_stages_after_the_stop_request_counts_as_finished(
         monkeypatch, capsys, how, status, finished):
-    monkeypatch.setattr(pipeline_run, "run_within", lambda argv, budget_s: (how, status))
+    monkeypatch.setattr(pipeline_run, "run_within",
+                        lambda argv, budget_s, notice_s: (how, status))
     assert pipeline_run._train(["env=hopper"], 60) is finished
     assert ("run again" in capsys.readouterr().out) is (how != "finished" and not finished)

@@ -26,7 +26,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11 + 1 + 6 + 2 + 2 + 2
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11 + 1 + 7 + 2 + 2 + 2
 
 
 def test_halved_perturbation_halves_each_range():
