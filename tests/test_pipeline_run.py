@@ -205,7 +205,7 @@ def test_advance_until_a_stage_runs_each_unfinished_stage_up_to_it_in_turn(
 
     calls = []
 
-    def train(command, budget_s, fail_at=""):
+    def train(command, budget_s, notice_s, fail_at=""):
         calls.append(command)
         stage = command[-1].removeprefix("stage=")
         if stage == fail_at:
@@ -214,7 +214,7 @@ def test_advance_until_a_stage_runs_each_unfinished_stage_up_to_it_in_turn(
         (run_dir / stage / "summary.json").write_text("{}")
         return True
 
-    monkeypatch.setattr(pipeline_run, "_train", lambda c, b: train(c, b, fail_at="transfer"))
+    monkeypatch.setattr(pipeline_run, "_train", lambda c, b, n: train(c, b, n, fail_at="transfer"))
     assert not pipeline_run.advance("variant", "hopper", [], 60, until="transfer")
     assert calls == [[f"resume={run_dir}", "stage=tcrl"], [f"resume={run_dir}", "stage=transfer"]]
     monkeypatch.setattr(pipeline_run, "_train", train)
@@ -227,7 +227,7 @@ def test_advance_until_a_stage_runs_each_unfinished_stage_up_to_it_in_turn(
     assert calls == []
     # Without `until` a run is finished at its configuration's last stage: algo=ppo's
     # source stage (learning.py's runs), algo=tcrl's report.
-    monkeypatch.setattr(pipeline_run, "_train", lambda command, budget_s: True)
+    monkeypatch.setattr(pipeline_run, "_train", lambda command, budget_s, notice_s: True)
     assert not pipeline_run.advance("variant", "hopper", [], 60)
     ppo = config_lib.parse_overrides(
         ["env=hopper", "preset=smoke", "algo=ppo", f"run_root={tmp_path / 'runs' / 'ppo'}"])
