@@ -23,6 +23,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 from tcrl_jax import config as config_lib  # noqa: E402
+from tcrl_jax import pipeline  # noqa: E402
 from tcrl_jax import report  # noqa: E402
 
 # Table 1's ratios (report.table1_ratios' keys) and the start and group each divides.
@@ -33,7 +34,7 @@ RATIOS = {f"{start}_{group}_ratio": (start, group)
 def run_label(run_dir: pathlib.Path, config: config_lib.Config) -> str:
     """The study run's name: the folder above a trainer's run folder (`runs/<name>/<env>-
     <algo>-seed...`), or a collected copy's own name (`results/<name>`)."""
-    trainers = run_dir.name.startswith(f"{config.env.name}-{config.algo}-seed")
+    trainers = run_dir.name.startswith(pipeline.run_name_prefix(config))
     return run_dir.parent.name if trainers else run_dir.name
 
 

@@ -38,6 +38,12 @@ from tcrl_jax.provenance import provenance
 PROVENANCE = "provenance.json"
 
 
+def run_name_prefix(config: config_lib.Config) -> str:
+    """How the trainer's run folders of `config` begin: `<env>-<algo>-seed`, then the seed,
+    the seed count and the start time (run_dir_for)."""
+    return f"{config.env.name}-{config.algo}-seed"
+
+
 def run_dir_for(config: config_lib.Config) -> pathlib.Path:
     """The run folder: the one being resumed, or a new one (created here). Each start
     appends its command, device, versions, commit and date to provenance.json."""
@@ -48,7 +54,7 @@ def run_dir_for(config: config_lib.Config) -> pathlib.Path:
         stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(sharding.agree(int(time.time()))))
         seeds = f"x{config.seeds}" if config.seeds > 1 else ""
         run_dir = (pathlib.Path(config.run_root)
-                   / f"{config.env.name}-{config.algo}-seed{config.seed}{seeds}-{stamp}")
+                   / f"{run_name_prefix(config)}{config.seed}{seeds}-{stamp}")
         if sharding.is_primary():
             # Made complete under another name, then renamed: a kill leaves either no run
             # folder or one with its config.json, which resume= can read.
