@@ -2,14 +2,16 @@
 
     python experiments/learning.py [--env hopper] [--preset fast] [--env-steps 3000000]
         [--seeds 3] [--evals 10] [--parts ours,brax] [--budget-s 540] [--eval-reserve-s 90]
-        [--brax-seeds-per-call 0] [--brax-reward-scaling 1.0] [--set key=value ...]
+        [--stop-notice-s 30] [--brax-seeds-per-call 0] [--brax-reward-scaling 1.0]
+        [--set key=value ...]
         [--tar-dir DIR] [--unpack-dir DIR] [--out experiments/results] [--tag gpu]
 
 - ours: the product itself, `python -m tcrl_jax.train env=<env> algo=ppo preset=<preset>
   seeds=<seeds> ppo.total_env_steps=<env steps> eval_every=<env steps / evals>` (the
   seeds vmapped in one program), run through `pipeline_run.advance`: it runs within
   `--budget-s` less `--eval-reserve-s`, which are kept for the final evaluation of its
-  policies in this process, and resumes from its checkpoint at the next call
+  policies in this process (asked to stop `--stop-notice-s` before its share ends, as
+  `pipeline_run.py` asks), and resumes from its checkpoint at the next call
   (experiments/runs/learning_<env>_<tag>/, git-ignored). A device machine starts bare:
   `--tar-dir` packs that run folder into DIR/learning_<env>_<tag>.tgz (or parts) to carry
   back, and `--unpack-dir` restores it from there before the run.
@@ -137,11 +139,12 @@ def final_evaluation(config: config_lib.Config, act, policies: list) -> list[dic
 
 
 def run_ours(config: config_lib.Config, overrides: list[str], name: str,
-             budget_s: float, tar: str = "") -> dict | None:
-    """Advance our run within `budget_s` (packing its folder into `tar` if given); its
-    summary, curves and final evaluation once finished."""
+             budget_s: float, tar: str = "",
+             notice_s: float = pipeline_run.STOP_NOTICE_S) -> dict | None:
+    """Advance our run within `budget_s` (packing its folder into `tar` if given; asked to
+    stop `notice_s` before the end); its summary, curves and final evaluation once finished."""
     start = time.perf_counter()
-    pipeline_run.advance(name, config.env.name, overrides, budget_s, tar)
+    pipeline_run.advance(name, config.env.name, overrides, budget_s, tar, notice_s=notice_s)
     run_dir = pipeline_run.run_folder(name)
     summary_path = run_dir / "source" / "summary.json" if run_dir else None
     if summary_path is None or not summary_path.exists():
@@ -361,6 +364,7 @@ def main() -> None:
     parser.add_argument("--eval-reserve-s", type=float, default=EVAL_RESERVE_S,
                         help="seconds of --budget-s kept after our run for the final "
                              "evaluation of its policies (default: %(default)s)")
+    pipeline_run.add_stop_notice(parser)
     parser.add_argument("--tar-dir", default="",
                         help="pack our run folder into DIR/learning_<env>_<tag>.tgz")
     parser.add_argument("--unpack-dir", default="",
@@ -427,7 +431,7 @@ def main() -> None:
     if "ours" in parts:
         budget_s = args.budget_s - args.eval_reserve_s - (time.perf_counter() - call_start)
         tar = str(pathlib.Path(args.tar_dir) / f"{name}.tgz") if args.tar_dir else ""
-        found = run_ours(config, overrides, name, budget_s, tar)
+        found = run_ours(config, overrides, name, budget_s, tar, args.stop_notice_s)
         if found is not None:
             result["parts"]["ours"] = {**found, "provenance": result["provenance"]}
         save()

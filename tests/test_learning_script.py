@@ -158,7 +158,7 @@ def test_a_call_starts_no_brax_seed_its_budget_cannot_hold(monkeypatch, tmp_path
     assert [run["seed"] for run in result["parts"]["brax"]["seeds"]] == [0, 1]
 
 
-def test_our_run_gets_the_budget_less_the_evaluation_reserve_and_travels_packed(
+def test_our_run_gets_the_budget_less_the_evaluation_reserve_the_stop_notice_and_travels_packed(
         monkeypatch, tmp_path):
     clock = {"now": 0.0}
     calls = []
@@ -166,8 +166,8 @@ def test_our_run_gets_the_budget_less_the_evaluation_reserve_and_travels_packed(
     carry.mkdir()
     (carry / "learning_hopper_t.tgz").write_bytes(b"an earlier call's archive")
 
-    def fake_run_ours(config, overrides, name, budget_s, tar):
-        calls.append(("run", name, budget_s, tar))
+    def fake_run_ours(config, overrides, name, budget_s, tar, notice_s):
+        calls.append(("run", name, budget_s, tar, notice_s))
         return None  # not finished in this call
 
     monkeypatch.setattr(learning, "time",
@@ -178,8 +178,9 @@ def test_our_run_gets_the_budget_less_the_evaluation_reserve_and_travels_packed(
     monkeypatch.setattr(learning, "plot", lambda result, path: None)
     monkeypatch.setattr(sys, "argv", ["learning.py", "--parts", "ours", "--preset", "smoke",
                                       "--budget-s", "500", "--eval-reserve-s", "120",
+                                      "--stop-notice-s", "90",
                                       "--unpack-dir", str(carry), "--tar-dir", str(out),
                                       "--out", str(out), "--tag", "t"])
     learning.main()
     assert calls == [("unpack", "learning_hopper_t", carry / "learning_hopper_t.tgz"),
-                     ("run", "learning_hopper_t", 380.0, str(out / "learning_hopper_t.tgz"))]
+                     ("run", "learning_hopper_t", 380.0, str(out / "learning_hopper_t.tgz"), 90.0)]
