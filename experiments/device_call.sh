@@ -18,6 +18,10 @@ shift
 # The device's copy of the tree has no usable .git: provenance.json takes the commit from here.
 : "${TCRL_COMMIT:?TCRL_COMMIT names the commit the call runs (git rev-parse --short HEAD)}"
 export TCRL_COMMIT XLA_PYTHON_CLIENT_PREALLOCATE=false
+# jax's compile cache (tcrl_jax.train's compile_cache) in a git-ignored folder of the tree,
+# which the device keeps between the calls of a warm machine: a resume reads its programs
+# back instead of compiling them again (a minute or more of every call of 2026-12-24).
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/experiments/runs/xla_cache}
 python=${PYTHON:-python3}
 wheels=${WHEELS:-experiments/runs/whl_min}
 if compgen -G "$wheels/*.whl" > /dev/null; then

@@ -210,6 +210,14 @@ ALGOS = ("ppo", "tcrl")
 EVAL_MODES = ("auto", "alongside", "separate")
 # jax.lax.Precision's names for float32 matrix products; "default" keeps jax's setting.
 MATMUL_PRECISIONS = ("default", "high", "highest")
+DEFAULT_COMPILE_CACHE = "~/.cache/tcrl_jax/xla"
+# How a process starts, not what the run is: not saved in config.json, and given again
+# (with resume=) on every start.
+LAUNCH_KEYS = ("compile_cache",)
+
+
+def is_launch_key(key: str) -> bool:
+    return key.startswith("distributed.") or key in LAUNCH_KEYS
 ATTACKER_CRITICS = ("inherited", "fresh")  # transfer.attacker_critic
 MAZE = "maze"
 ENVIRONMENTS = (*registry.ROBOTS, MAZE)
@@ -267,6 +275,13 @@ class Config:
     # float32 there too (MuJoCo Playground's advice, for results that agree across GPUs);
     # high: bfloat16 x3. A CPU computes float32 whichever is chosen.
     matmul_precision: str = "default"
+    # Where jax keeps the compiled programs between processes (its persistent compilation
+    # cache), so that a resumed or repeated run reads them back instead of compiling (an
+    # MJX program takes 10-50 s on 2 CPU cores; the smoke pipeline on hopper, 508 s cold,
+    # 101 s warm). A launch setting like distributed.*, not saved with the run: a cached
+    # program is the one compiling would give. "": none of ours; the default yields to a
+    # cache jax already has (JAX_COMPILATION_CACHE_DIR).
+    compile_cache: str = DEFAULT_COMPILE_CACHE
     # Checkpoint the whole training state likewise (and at the end).
     checkpoint_every: int = 150_000
     # With the environments' physics (about 4.7 KB per hopper environment), so that a
@@ -689,16 +704,17 @@ def _set(config: Config, key: str, text: str) -> None:
     setattr(target, field_name, _coerce(key, text, kind))
 
 
-def launch_settings(args: Sequence[str]) -> DistributedConfig:
-    """The `distributed.*` settings among `args`, validated, without touching the rest
-    (which `parse_overrides` then checks)."""
+def launch_settings(args: Sequence[str]) -> Config:
+    """A default Config with the launch settings among `args` (`distributed.*`,
+    `compile_cache`), validated, without touching the rest (which `parse_overrides` then
+    checks): they act before anything is built or compiled."""
     holder = Config()
     for arg in args:
         key, sep, value = arg.partition("=")
-        if sep and key.strip().startswith("distributed."):
+        if sep and is_launch_key(key.strip()):
             _set(holder, key.strip(), value.strip())
     holder.distributed.validate()
-    return holder.distributed
+    return holder
 
 
 def parse_overrides(args: Sequence[str]) -> Config:
@@ -717,12 +733,13 @@ def parse_overrides(args: Sequence[str]) -> Config:
                 "stage out to run every unfinished stage"))
     resumes = [value for key, value in pairs if key == "resume"]
     if resumes:
-        launch = [(key, value) for key, value in pairs if key.startswith("distributed.")]
+        launch = [(key, value) for key, value in pairs if is_launch_key(key)]
         others = [key for key, _ in pairs
-                  if key not in ("resume", "stage") and not key.startswith("distributed.")]
+                  if key not in ("resume", "stage") and not is_launch_key(key)]
         if others:
             raise ConfigError(f"resume=DIR continues a run with its saved configuration; it "
-                              f"takes no other keys but stage= and distributed.* (got {others})")
+                              f"takes no other keys but stage=, compile_cache= and "
+                              f"distributed.* (got {others})")
         stages = [value for key, value in pairs if key == "stage"]
         config = load_run_config(resumes[-1], stages[-1] if stages else "")
         for key, value in launch:
@@ -746,9 +763,10 @@ def parse_overrides(args: Sequence[str]) -> Config:
 
 def to_dict(config: Config) -> dict:
     """The run's configuration, as config.json stores it (without the launch settings,
-    `distributed.*`)."""
+    `distributed.*` and `compile_cache`)."""
     raw = dataclasses.asdict(config)
-    raw.pop("distributed")
+    for key in ("distributed", *LAUNCH_KEYS):
+        raw.pop(key)
     return raw
 
 

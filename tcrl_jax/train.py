@@ -13,6 +13,7 @@ algo=tcrl the MuJoCo pipeline ends with the transfer attack and the report;
 from __future__ import annotations
 
 import dataclasses
+import os
 import pathlib
 import sys
 from typing import Callable, Sequence
@@ -76,15 +77,42 @@ def set_matmul_precision(precision: str) -> None:
         jax.config.update("jax_default_matmul_precision", precision)
 
 
+def set_compile_cache(folder: str) -> None:
+    """Keep the programs compiled from here on in `folder` (`Config.compile_cache`) and
+    read them back from there; "" leaves jax's setting as it is, and so does the default
+    where jax already has a cache (JAX_COMPILATION_CACHE_DIR). A folder given that
+    cannot be created or written is a ConfigError; the default one, a printed note (the
+    run goes on, compiling as without a cache)."""
+    default = folder == config_lib.DEFAULT_COMPILE_CACHE
+    if not folder or (default and jax.config.jax_compilation_cache_dir):
+        return
+    path = pathlib.Path(folder).expanduser()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        problem = "" if os.access(path, os.W_OK) else "not writable"
+    except OSError as error:
+        problem = f"cannot create it ({error.strerror})"
+    if not problem:
+        jax.config.update("jax_compilation_cache_dir", str(path))
+    elif default:
+        print(f"# no compile cache in {folder}: {problem}; compile_cache=DIR names another")
+    else:
+        raise config_lib.ConfigError(f"compile_cache={folder!r}: {problem}; give a writable "
+                                     "folder, or compile_cache= for none")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help", "help") for a in argv):
         print(usage())
         return 0
     try:
-        # Joining a multi-process job comes first: validating the rest loads the
-        # robots' models, which starts jax's backend, after which it cannot be joined.
-        sharding.initialize(**dataclasses.asdict(config_lib.launch_settings(argv)))
+        # Joining a multi-process job and naming the compile cache come first:
+        # validating the rest loads the robots' models, which starts jax's backend
+        # (after which it cannot be joined) and compiles (after which jax keeps its cache).
+        launch = config_lib.launch_settings(argv)
+        sharding.initialize(**dataclasses.asdict(launch.distributed))
+        set_compile_cache(launch.compile_cache)
         config = config_lib.parse_overrides(argv)
     except config_lib.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)

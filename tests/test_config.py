@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 
@@ -196,6 +197,66 @@ def test_cli_prints_the_resolved_config_and_rejects_bad_keys(capsys, tmp_path):
     assert train.main(["ppo.minibatch_size=100", f"run_root={tmp_path}"]) == 2
     assert "minibatch_size=100 must divide" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # bad input leaves no run folder behind
+
+
+def test_the_compile_cache_is_a_launch_setting_given_again_on_resume(tmp_path):
+    config = config_lib.parse_overrides(["env=hopper", f"compile_cache={tmp_path / 'c'}"])
+    assert config.compile_cache == str(tmp_path / "c")
+    saved = config_lib.to_dict(config)
+    assert "compile_cache" not in saved  # not what the run computes
+    (tmp_path / config_lib.RUN_CONFIG).write_text(json.dumps(saved))
+    resumed = config_lib.parse_overrides([f"resume={tmp_path}", "compile_cache="])
+    assert resumed.compile_cache == "" and resumed.resume == str(tmp_path)
+    assert config_lib.parse_overrides([f"resume={tmp_path}"]).compile_cache == \
+        config_lib.DEFAULT_COMPILE_CACHE
+    with pytest.raises(config_lib.ConfigError, match="but stage=, compile_cache= and "
+                       "distributed.\\* \\(got \\['seed'\\]\\)"):
+        config_lib.parse_overrides([f"resume={tmp_path}", "seed=1"])
+
+
+def test_a_compile_cache_that_cannot_be_made_is_refused_before_anything_is_built(
+        capsys, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    runs = tmp_path / "runs"
+    assert train.main(["env=hopper", f"compile_cache={blocker / 'cache'}",
+                       f"run_root={runs}"]) == 2
+    assert f"compile_cache='{blocker / 'cache'}': cannot create it" in capsys.readouterr().err
+    assert not runs.exists()
+
+
+def test_the_default_compile_cache_yields_to_jax_s_own_and_an_unusable_one_is_a_note(
+        capsys, monkeypatch, tmp_path):
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    assert before  # tests/conftest.py's session cache
+    train.set_compile_cache(config_lib.DEFAULT_COMPILE_CACHE)
+    assert jax.config.jax_compilation_cache_dir == before
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    monkeypatch.setattr(config_lib, "DEFAULT_COMPILE_CACHE", str(blocker / "cache"))
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        train.set_compile_cache(str(blocker / "cache"))  # the default, unusable here
+        assert jax.config.jax_compilation_cache_dir is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+    assert f"# no compile cache in {blocker / 'cache'}: cannot create it" in \
+        capsys.readouterr().out
+
+
+def test_the_compile_cache_is_set_before_the_first_program_compiles(tmp_path):
+    # Validating a configuration compiles small programs; a cache named after that would
+    # be ignored by jax, which fixes its cache at the first compile.
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    cache = tmp_path / "cache"
+    result = subprocess.run([sys.executable, "-m", "tcrl_jax.train", "env=hopper",
+                             "dry_run=true", f"compile_cache={cache}"], env=env,
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert any(cache.iterdir())
 
 
 def test_algo_ppo_runs_the_source_stage_only_and_tcrl_every_stage():
