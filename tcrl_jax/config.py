@@ -212,15 +212,15 @@ EVAL_MODES = ("auto", "alongside", "separate")
 MATMUL_PRECISIONS = ("default", "high", "highest")
 DEFAULT_COMPILE_CACHE = "~/.cache/tcrl_jax/xla"
 # How a process starts, not what the run is: not saved in config.json, and given again
-# (with resume=) on every start.
+# (with resume=) on every start; distributed.* too.
 LAUNCH_KEYS = ("compile_cache",)
+ATTACKER_CRITICS = ("inherited", "fresh")  # transfer.attacker_critic
+MAZE = "maze"
+ENVIRONMENTS = (*registry.ROBOTS, MAZE)
 
 
 def is_launch_key(key: str) -> bool:
     return key.startswith("distributed.") or key in LAUNCH_KEYS
-ATTACKER_CRITICS = ("inherited", "fresh")  # transfer.attacker_critic
-MAZE = "maze"
-ENVIRONMENTS = (*registry.ROBOTS, MAZE)
 
 
 @dataclasses.dataclass
@@ -277,10 +277,10 @@ class Config:
     matmul_precision: str = "default"
     # Where jax keeps the compiled programs between processes (its persistent compilation
     # cache), so that a resumed or repeated run reads them back instead of compiling (an
-    # MJX program takes 10-50 s on 2 CPU cores; the smoke pipeline on hopper, 508 s cold,
-    # 101 s warm). A launch setting like distributed.*, not saved with the run: a cached
-    # program is the one compiling would give. "": none of ours; the default yields to a
-    # cache jax already has (JAX_COMPILATION_CACHE_DIR).
+    # MJX program takes 10-50 s on 2 CPU cores; the smoke pipeline on hopper, 503 s cold,
+    # 147 s warm: PERFORMANCE.md). A launch setting like distributed.*, not saved with the
+    # run: a cached program is the one compiling would give. "": none of ours; the default
+    # yields to a cache jax already has (JAX_COMPILATION_CACHE_DIR).
     compile_cache: str = DEFAULT_COMPILE_CACHE
     # Checkpoint the whole training state likewise (and at the end).
     checkpoint_every: int = 150_000
