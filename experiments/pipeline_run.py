@@ -11,7 +11,8 @@ advances the run, and the next call carries the folder back: `--tar` packs it fo
 (`pack`: the latest checkpoint of each stage, of a finished stage only its policy, in
 parts of at most 15 MiB, the most a device call returns per file); the next call
 carries those files and `--unpack` restores the folder from them before resuming (a
-warm machine that kept the folder keeps it). An unfinished stage's checkpoint holds every
+warm machine that kept the folder keeps it; a folder that is an earlier state of the
+archived run is replaced, and one advanced apart from it is refused). An unfinished stage's checkpoint holds every
 environment's physics unless the run was started with `--set checkpoint_env_state=false`
 (then a few MB; its resumed stage restarts its episodes), which a run spread over calls
 on machines that may be taken back needs. A resumed run keeps its saved configuration:
@@ -181,23 +182,50 @@ def archive_files(carried: pathlib.Path) -> list[pathlib.Path]:
     return parts or ([carried] if carried.exists() else [])
 
 
+def _invocations(run_dir: pathlib.Path) -> list[dict]:
+    """The run's starts and resumes, oldest first (provenance.json)."""
+    path = run_dir / pipeline.PROVENANCE
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def _packed_invocations(packed: tarfile.TarFile) -> list[dict]:
+    """`_invocations` of the run folder a `pack` archive holds."""
+    for member in packed.getmembers():
+        if member.name.count("/") == 1 and member.name.endswith(f"/{pipeline.PROVENANCE}"):
+            return json.load(packed.extractfile(member))
+    return []
+
+
 def unpack(name: str, carried: pathlib.Path) -> None:
     """Restore experiments/runs/<name>/ from `carried` (a `pack` archive, or its parts
-    `carried`.partNN), unless a run folder is already there; the stages it shares with
-    another run are copied from that run's folder, which must be here (unpacked first)."""
-    if run_folder(name) is not None:
-        print(f"# {run_folder(name)} is already here: {carried} not unpacked")
-        return
+    `carried`.partNN); the stages it shares with another run are copied from that run's
+    folder, which must be here (unpacked first). A run folder already here is kept when
+    the archive holds no invocation it lacks (a warm machine's, or one advanced here
+    since), replaced when it is an earlier state of the archived run (its invocations
+    the archive's first ones: a folder left from an earlier session), and otherwise
+    (the two advanced apart) refused, naming both."""
     parts = archive_files(carried)
     if not parts:
         raise SystemExit(f"--unpack {carried}: neither it nor {carried}.partNN exists")
     data = b"".join(part.read_bytes() for part in parts)
-    # Into a sibling folder first: a kill while extracting leaves no half-restored run
-    # that the next call would resume.
-    unpacking = RUNS / f".{name}.unpacking"
-    shutil.rmtree(unpacking, ignore_errors=True)
-    unpacking.mkdir(parents=True)
     with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as packed:
+        archived = _packed_invocations(packed)
+        local = run_folder(name)
+        if local is not None:
+            here = _invocations(local)
+            if archived[:len(here)] != here and here[:len(archived)] != archived:
+                last = [entries[-1].get("date") if entries else None for entries in (here, archived)]
+                raise SystemExit(
+                    f"{local} and {carried} were advanced apart (last invoked {last[0]} here, "
+                    f"{last[1]} in the archive): remove the one not wanted")
+            if len(archived) <= len(here):
+                print(f"# {local} is already here: {carried} not unpacked")
+                return
+        # Into a sibling folder first: a kill while extracting leaves no half-restored
+        # run that the next call would resume.
+        unpacking = RUNS / f".{name}.unpacking"
+        shutil.rmtree(unpacking, ignore_errors=True)
+        unpacking.mkdir(parents=True)
         packed.extractall(unpacking, filter="data")
     for run_dir in unpacking.iterdir():
         try:
@@ -205,6 +233,10 @@ def unpack(name: str, carried: pathlib.Path) -> None:
         except SystemExit:
             shutil.rmtree(unpacking)
             raise
+    if local is not None:
+        print(f"# {local} holds {len(here)} of the archive's {len(archived)} invocations: "
+              f"replaced by {carried}")
+        shutil.rmtree(local)
     (RUNS / name).mkdir(parents=True, exist_ok=True)
     for item in unpacking.iterdir():
         item.rename(RUNS / name / item.name)

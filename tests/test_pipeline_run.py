@@ -110,6 +110,44 @@ def test_packed_run_keeps_the_latest_checkpoints_and_finished_stages_policies(
     assert (run_dir / "tcrl" / "kept.txt").exists()
 
 
+def _invoked(run_dir: pathlib.Path, *dates: str) -> None:
+    (run_dir / "provenance.json").write_text(json.dumps([{"date": d} for d in dates]))
+
+
+def test_a_folder_left_behind_by_the_archive_is_replaced_and_one_advanced_apart_refused(
+        tmp_path, monkeypatch):
+    """Which of a run folder already here and a carried archive of it is unpacked goes by
+    their invocations (provenance.json): the one that extends the other."""
+    runs = tmp_path / "runs"
+    monkeypatch.setattr(pipeline_run, "RUNS", runs)
+    run_dir = runs / "study" / "hopper-tcrl-seed0x2-1"
+    (run_dir / "tcrl").mkdir(parents=True)
+    (run_dir / "config.json").write_text("{}")
+    (run_dir / "tcrl" / "state.txt").write_text("advanced on the device")
+    _invoked(run_dir, "first", "device call")
+    pipeline_run.pack(run_dir, tmp_path / "study.tgz")
+
+    # This machine's folder from before the device call: replaced by the archive's.
+    (run_dir / "tcrl" / "state.txt").write_text("stale")
+    _invoked(run_dir, "first")
+    pipeline_run.unpack("study", tmp_path / "study.tgz")
+    assert (run_dir / "tcrl" / "state.txt").read_text() == "advanced on the device"
+    assert sorted(p.name for p in runs.iterdir()) == ["study"]
+
+    # Advanced here since (e.g. its numbers collected): kept.
+    _invoked(run_dir, "first", "device call", "collected here")
+    (run_dir / "tcrl" / "state.txt").write_text("ahead")
+    pipeline_run.unpack("study", tmp_path / "study.tgz")
+    assert (run_dir / "tcrl" / "state.txt").read_text() == "ahead"
+
+    # Resumed here from the state before the device call: neither holds the other's work.
+    _invoked(run_dir, "first", "resumed here")
+    with pytest.raises(SystemExit, match="advanced apart .*resumed here.*device call"):
+        pipeline_run.unpack("study", tmp_path / "study.tgz")
+    assert (run_dir / "tcrl" / "state.txt").read_text() == "ahead"
+    assert sorted(p.name for p in runs.iterdir()) == ["study"]
+
+
 def test_a_repeated_first_command_resumes_and_other_settings_are_refused(tmp_path):
     run_dir = tmp_path / "hopper-tcrl-seed0x3-1"
     run_dir.mkdir()
