@@ -418,10 +418,15 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
         last_return[:] = [r["episode_return"] for r in latest]
         wall_before = float(latest[-1].get(WALL_KEY, 0.0))
     if schedule.eval_alongside:
-        # A slot more for each evaluation a resume starts again: they all start at once,
-        # where the slots count those started one by one during an episode.
+        # The evaluations a resume starts again start at once and end together, as the
+        # one the slots count beside those started during its episode: a slot more for
+        # each beyond the first. A resume with none or one (a stop's checkpoint holds
+        # the one in flight) thus runs a fresh start's program, which jax's compile cache
+        # then holds; one slot more made every such resume compile its chunk again (67 s
+        # of an H100 call, 2026-12-24).
         evaluator = EvaluationsAlongside(trainer, eval_env, state.policy(), evaluation_slots(
-            schedule, envs_per_agent(env), env_episode_length(eval_env)) + len(evaluating))
+            schedule, envs_per_agent(env), env_episode_length(eval_env))
+            + max(len(evaluating) - 1, 0))
     else:
         evaluator = SeparateEvaluations(trainer, eval_env)
 

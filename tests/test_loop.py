@@ -552,6 +552,42 @@ def test_a_resume_gives_the_evaluations_it_starts_again_slots_of_their_own(tmp_p
     assert resumed["evaluations"] == through["evaluations"]
 
 
+def test_a_resume_with_one_evaluation_to_start_again_runs_a_fresh_starts_program(
+        tmp_path, monkeypatch):
+    """The evaluations alongside are part of the training chunk's program: a resume whose
+    checkpoint holds one in flight (as a stop's does) keeps a fresh start's slots, so
+    jax's compile cache has its program; each one more takes a slot more."""
+    settings = dict(num_seeds=2, alongside=True, collects_per_call=1)
+    slots = []
+    original_init = loop.EvaluationsAlongside.__init__
+
+    def recording_init(self, trainer, eval_env, policy, num_slots):
+        slots.append(num_slots)
+        original_init(self, trainer, eval_env, policy, num_slots)
+
+    monkeypatch.setattr(loop.EvaluationsAlongside, "__init__", recording_init)
+    through = run(tmp_path / "through", **settings)
+    original_update = logging.Progress.update
+
+    def update_then_signal(self, step, episode_return):
+        original_update(self, step, episode_return)
+        if step == 128:  # the first evaluation's step: stopped with it in flight
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(logging.Progress, "update", update_then_signal)
+    with stopping.requests(), pytest.raises(stopping.Stopped):
+        run(tmp_path / "stopped", **settings)
+    monkeypatch.setattr(logging.Progress, "update", original_update)
+    ckpts = checkpoint.Checkpoints(tmp_path / "stopped", meta(2))
+    assert ckpts.latest_step() == 128
+    assert ckpts.restore_unlogged(128)["evaluated"] == [128]
+    ckpts.close()
+    resumed = run(tmp_path / "stopped", **settings)
+    assert slots == [3, 3, 3]  # 20 steps of 8 envs span 1.25 evaluation intervals
+    assert read_rows(tmp_path / "stopped") == read_rows(tmp_path / "through")
+    assert resumed["evaluations"] == through["evaluations"]
+
+
 def test_stopped_and_resumed_run_alongside_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     through = run(tmp_path / "through", alongside=True)
     # Killed as the final rows are logged: the checkpoint at 384 holds 256 and 384, which
