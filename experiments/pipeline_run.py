@@ -233,14 +233,20 @@ def unpack(name: str, carried: pathlib.Path) -> None:
         except SystemExit:
             shutil.rmtree(unpacking)
             raise
+    # The folder replaced is moved aside (out of RUNS/<name>, where it would count as a
+    # second run) before the new one moves in and removed after: a kill leaves either
+    # folder whole, or none and the archive.
+    replaced = RUNS / f".{name}.replaced"
+    shutil.rmtree(replaced, ignore_errors=True)
     if local is not None:
         print(f"# {local} holds {len(here)} of the archive's {len(archived)} invocations: "
               f"replaced by {carried}")
-        shutil.rmtree(local)
+        local.rename(replaced)
     (RUNS / name).mkdir(parents=True, exist_ok=True)
     for item in unpacking.iterdir():
         item.rename(RUNS / name / item.name)
     unpacking.rmdir()
+    shutil.rmtree(replaced, ignore_errors=True)
     print(f"# {run_folder(name)} unpacked from {len(parts)} file(s)")
 
 

@@ -8,10 +8,12 @@ PPO source policies and the same fresh initialization (scratch), with the same k
 targets: apart from the device, the compiled program and their float rounding, those
 fine-tunes are one computation done again. Their spread is the noise against which the
 runs' TCRL rows are compared: a difference between two runs smaller than it is not
-established by them. Runs are replicates of a start when their robot, seeds, PPO, domain
-and transfer settings agree; for the PPO start also its source policies (their final
-returns stand for them) and the thief's settings (critic, log-std), which scratch, having
-neither trained, does not read. Writes replicate_noise_<tag>.json and .md.
+established by them. Runs are replicates of a start when their robot, seeds, PPO,
+domain, evaluation and transfer settings (each configuration read with its defaults
+filled in) and their fine-tune targets (`transfer/targets.json`, to within float
+rounding) agree; for the PPO start also its source policies (their final returns stand
+for them) and the thief's settings (critic, log-std), which scratch, having neither
+trained, does not read. Writes replicate_noise_<tag>.json and .md.
 """
 
 from __future__ import annotations
@@ -27,40 +29,56 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-from tcrl_jax import report  # noqa: E402
+from tcrl_jax import config as config_lib  # noqa: E402
+from tcrl_jax import logging, report  # noqa: E402
 
 STARTS = ("ppo", "scratch")
 GROUPS = ("authorized", "unauthorized")
 # What scratch's fine-tune does not read: it has no trained critic or log-std to keep.
 THIEFS_SETTINGS = ("attacker_critic", "reset_log_std")
+# Settings of the transfer stage that only say when it evaluates, not what it trains.
+NOT_TRAINED = ("eval_every",)
 
 
 def collected_runs(results: pathlib.Path) -> Iterator[dict]:
     """Each run under `results` whose report holds its transfer stage's numbers."""
     for numbers in sorted(results.glob("*/report/transfer.json")):
         folder = numbers.parent.parent
-        config = json.loads((folder / "config.json").read_text())
         data = json.loads(numbers.read_text())
         if "per_seed" not in data:  # the maze's DQN report, laid out otherwise
             continue
-        yield {"name": folder.name, "config": config, "source_return": data["source_return"],
+        # Through the configuration's own reader: a key saved before it existed is its
+        # default (or what `from_dict` says such a run ran).
+        config = config_lib.to_dict(config_lib.from_dict(
+            json.loads((folder / "config.json").read_text())))
+        targets = json.loads((folder / "transfer" / "targets.json").read_text())
+        yield {"name": folder.name, "config": config, "targets": targets,
+               "source_return": data["source_return"],
                "per_seed": data["per_seed"],
                "devices": sorted(report.invocation_summary(data["invocations"])["devices"])}
 
 
 def replicate_key(run: dict, start: str) -> str:
-    """Equal for two runs exactly when their `start` fine-tunes are the same computation."""
+    """Equal for two runs whose `start` fine-tunes are the same computation on targets
+    that agree (`same_targets`)."""
     config = run["config"]
-    transfer = dict(config["transfer"])
-    identity: dict[str, Any] = {key: config[key] for key in ("seed", "seeds", "env", "ppo",
-                                                            "domains")}
+    transfer = {key: value for key, value in config["transfer"].items()
+                if key not in NOT_TRAINED}
+    identity: dict[str, Any] = {key: config[key] for key in (
+        "seed", "seeds", "env", "ppo", "domains", "eval_episodes", "matmul_precision")}
     if start == "ppo":
         identity["source"] = round(run["source_return"]["ppo"], 3)
     else:
         for key in THIEFS_SETTINGS:
-            transfer.pop(key, None)
+            transfer.pop(key)
     identity["transfer"] = transfer
     return json.dumps(identity, sort_keys=True)
+
+
+def same_targets(run: dict, other: dict) -> bool:
+    """The fine-tunes' domains agree, to within the last bits in which draws from one key
+    differ between backends."""
+    return logging.same_json(run["targets"], other["targets"])
 
 
 def spread(values: list[float]) -> float:
@@ -74,10 +92,16 @@ def replicate_groups(runs: list[dict]) -> list[dict]:
     before-fine-tune returns per run and per seed, and their spreads."""
     found = []
     for start in STARTS:
-        sets: dict[str, list[dict]] = {}
+        sets: list[tuple[str, list[dict]]] = []
         for run in runs:
-            sets.setdefault(replicate_key(run, start), []).append(run)
-        for members in sets.values():
+            key = replicate_key(run, start)
+            repeated = next((members for other, members in sets
+                             if other == key and same_targets(run, members[0])), None)
+            if repeated is None:
+                sets.append((key, [run]))
+            else:
+                repeated.append(run)
+        for _, members in sets:
             if len(members) < 2:
                 continue
             entry = {"start": start, "env": members[0]["config"]["env"]["name"],

@@ -11,17 +11,23 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experim
 
 import replicate_noise  # noqa: E402
 
+from tcrl_jax import config as config_lib  # noqa: E402
 
-def _collected(results: pathlib.Path, name: str, *, source: float, reset_log_std: bool,
-               ppo_final: list[float], scratch_final: list[float], mass_scale: float = 1.5,
-               device: str = "cpu: cpu") -> None:
-    """A results/<name>/ folder as pipeline_run.collect leaves it, two seeds."""
+TARGETS = {"authorized": [{"mass": 1.0}], "unauthorized": [{"mass": 1.5}, {"mass": 0.7}]}
+
+
+def _collected(results: pathlib.Path, name: str, *, ppo_final: list[float],
+               scratch_final: list[float], source: float = 100.0, targets=TARGETS,
+               device: str = "cpu: cpu", edit=lambda raw: None) -> None:
+    """A results/<name>/ folder as pipeline_run.collect leaves it, two seeds; `edit`
+    changes its saved configuration."""
     folder = results / name
     (folder / "report").mkdir(parents=True)
-    config = {"seed": 0, "seeds": 2, "env": {"name": "hopper"}, "ppo": {"lr": 3e-4},
-              "domains": {"mass_scale": mass_scale},
-              "transfer": {"attacker_critic": "inherited", "reset_log_std": reset_log_std}}
-    (folder / "config.json").write_text(json.dumps(config))
+    (folder / "transfer").mkdir()
+    raw = config_lib.to_dict(config_lib.Config(seeds=2))
+    edit(raw)
+    (folder / "config.json").write_text(json.dumps(raw))
+    (folder / "transfer" / "targets.json").write_text(json.dumps(targets))
 
     def group(final):
         return {"final": final, "before_finetune": [10.0, 30.0]}
@@ -33,21 +39,41 @@ def _collected(results: pathlib.Path, name: str, *, source: float, reset_log_std
          "invocations": [{"device": device}]}))
 
 
+def _set(section: str, key: str, value):
+    def edit(raw):
+        raw[section][key] = value
+    return edit
+
+
+def _older(raw):  # saved before the thief's settings existed: their defaults
+    del raw["transfer"]["attacker_critic"], raw["transfer"]["reset_log_std"]
+
+
 def test_replicates_are_runs_whose_start_reads_the_same_inputs(tmp_path):
-    _collected(tmp_path, "defaults", source=100.0, reset_log_std=False,
-               ppo_final=[100.0, 200.0], scratch_final=[50.0, 70.0], device="gpu: H200")
-    _collected(tmp_path, "reading", source=100.0, reset_log_std=False,
-               ppo_final=[300.0, 200.0], scratch_final=[50.0, 70.0])
-    # The thief's log-std reset changes the PPO start's fine-tune, not scratch's.
-    _collected(tmp_path, "attack", source=100.0, reset_log_std=True,
-               ppo_final=[1.0, 2.0], scratch_final=[60.0, 60.0])
-    # Another source (its return differs), and other domains: neither start repeats them.
-    _collected(tmp_path, "other_source", source=90.0, reset_log_std=False,
-               ppo_final=[5.0, 5.0], scratch_final=[50.0, 70.0])
-    _collected(tmp_path, "other_domains", source=100.0, reset_log_std=False,
-               ppo_final=[5.0, 5.0], scratch_final=[5.0, 5.0], mass_scale=1.25)
+    _collected(tmp_path, "defaults", ppo_final=[100.0, 200.0], scratch_final=[50.0, 70.0],
+               device="gpu: H200")
+    # Saved before the thief's settings existed, evaluated more often, its targets drawn
+    # on another backend (the last bits): the same fine-tunes.
+    nearly = {"authorized": [{"mass": 1.0 + 1e-7}], "unauthorized": TARGETS["unauthorized"]}
+    _collected(tmp_path, "reading", ppo_final=[300.0, 200.0], scratch_final=[50.0, 70.0],
+               targets=nearly,
+               edit=lambda raw: (_older(raw), _set("transfer", "eval_every", 64)(raw)))
+    # The thief's fresh critic changes the PPO start's fine-tune, not scratch's.
+    _collected(tmp_path, "attack", ppo_final=[1.0, 2.0], scratch_final=[60.0, 60.0],
+               edit=_set("transfer", "attacker_critic", "fresh"))
+    # Another source (its return differs): scratch alone repeats it.
+    _collected(tmp_path, "other_source", source=90.0, ppo_final=[5.0, 5.0],
+               scratch_final=[50.0, 70.0])
+    # Neither start repeats runs with other targets, domains, PPO settings or seeds.
+    _collected(tmp_path, "other_targets", ppo_final=[5.0, 5.0], scratch_final=[5.0, 5.0],
+               targets={"authorized": [{"mass": 1.1}], "unauthorized": TARGETS["unauthorized"]})
+    _collected(tmp_path, "other_domains", ppo_final=[5.0, 5.0], scratch_final=[5.0, 5.0],
+               edit=_set("domains", "mass_scale", 1.25))
+    _collected(tmp_path, "other_ppo", ppo_final=[5.0, 5.0], scratch_final=[5.0, 5.0],
+               edit=_set("ppo", "total_env_steps", 123))
+    _collected(tmp_path, "other_seed", ppo_final=[5.0, 5.0], scratch_final=[5.0, 5.0],
+               edit=lambda raw: raw.update(seed=1))
     (tmp_path / "maze" / "report").mkdir(parents=True)  # the maze's report: skipped
-    (tmp_path / "maze" / "config.json").write_text("{}")
     (tmp_path / "maze" / "report" / "transfer.json").write_text('{"dqn": {}}')
 
     groups = replicate_noise.replicate_groups(
@@ -66,7 +92,7 @@ def test_replicates_are_runs_whose_start_reads_the_same_inputs(tmp_path):
     scratch = next(g for g in groups if g["start"] == "scratch")
     assert scratch["authorized_final"]["per_run_mean"] == [60.0, 60.0, 60.0, 60.0]
     assert scratch["authorized_final"]["spread_of_means"] == 0.0
-    assert scratch["authorized_final"]["largest_seed_spread"] == pytest.approx(10.0 / 52.5)  # seed 0: 50, 60, 50, 50
+    assert scratch["authorized_final"]["largest_seed_spread"] == pytest.approx(10.0 / 52.5)
     text = replicate_noise.markdown({"runs": groups, "command": "c",
                                      "provenance": {"commit": "x", "device": "d", "date": "t"}})
     assert "| S1 | ppo | hopper | 2 | authorized | 150, 250 | 50.0% | 100.0% | 0.0% |" in text
