@@ -4,6 +4,7 @@
 #   command: TCRL_COMMIT=<HEAD's short hash> BUDGET=520 bash experiments/device_call.sh <study> [<run> ...]
 #   carry:   ["experiments/runs/whl_min"]      (the wheels the GPU image lacks; experiments/carry/README.md)
 #   timeout_s: BUDGET + 75 or more
+#   first:   python experiments/device_trim.py out <the runs it reads>   (64 MiB; `back` after)
 #
 # Installs the carried wheels, restores the runs from experiments/carry/<run>.tgz (the
 # archives of the stages they share first), advances the runs one after another in one
