@@ -31,9 +31,10 @@ import common  # noqa: E402
 
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax import logging, report  # noqa: E402
+from tcrl_jax.transfer import GROUPS  # noqa: E402
 
+# The starts every run of a robot fine-tunes again (transfer.STARTS less its own TCRL's).
 STARTS = ("ppo", "scratch")
-GROUPS = ("authorized", "unauthorized")
 # What scratch's fine-tune does not read: it has no trained critic or log-std to keep.
 THIEFS_SETTINGS = ("attacker_critic", "reset_log_std")
 # Settings of the transfer stage that only say when it evaluates, not what it trains.
@@ -87,36 +88,40 @@ def spread(values: list[float]) -> float:
     return (max(values) - min(values)) / abs(mean) if mean else float("inf")
 
 
+def replicate_sets(runs: list[dict], start: str) -> list[list[dict]]:
+    """`runs` partitioned into the sets whose `start` fine-tunes repeat one computation."""
+    sets: list[tuple[str, list[dict]]] = []
+    for run in runs:
+        key = replicate_key(run, start)
+        repeated = next((members for other, members in sets
+                         if other == key and same_targets(run, members[0])), None)
+        if repeated is None:
+            sets.append((key, [run]))
+        else:
+            repeated.append(run)
+    return [members for _, members in sets]
+
+
+def set_entry(start: str, members: list[dict]) -> dict:
+    """One replicate set's runs, and every group's final and before-fine-tune returns
+    per run and per seed, with their spreads."""
+    entry = {"start": start, "env": members[0]["config"]["env"]["name"],
+             "runs": [{"name": r["name"], "devices": r["devices"]} for r in members]}
+    for group in GROUPS:
+        for when in ("final", "before_finetune"):
+            per_run = [r["per_seed"][start][group][when] for r in members]
+            means = [sum(seeds) / len(seeds) for seeds in per_run]
+            entry[f"{group}_{when}"] = {
+                "per_run_mean": means, "per_run_per_seed": per_run,
+                "spread_of_means": spread(means),
+                "largest_seed_spread": max(spread(list(seed)) for seed in zip(*per_run))}
+    return entry
+
+
 def replicate_groups(runs: list[dict]) -> list[dict]:
-    """Each start's replicate sets of two runs or more, with every group's final and
-    before-fine-tune returns per run and per seed, and their spreads."""
-    found = []
-    for start in STARTS:
-        sets: list[tuple[str, list[dict]]] = []
-        for run in runs:
-            key = replicate_key(run, start)
-            repeated = next((members for other, members in sets
-                             if other == key and same_targets(run, members[0])), None)
-            if repeated is None:
-                sets.append((key, [run]))
-            else:
-                repeated.append(run)
-        for _, members in sets:
-            if len(members) < 2:
-                continue
-            entry = {"start": start, "env": members[0]["config"]["env"]["name"],
-                     "runs": [{"name": r["name"], "devices": r["devices"]} for r in members]}
-            for group in GROUPS:
-                for when in ("final", "before_finetune"):
-                    per_run = [r["per_seed"][start][group][when] for r in members]
-                    means = [sum(seeds) / len(seeds) for seeds in per_run]
-                    entry[f"{group}_{when}"] = {
-                        "per_run_mean": means, "per_run_per_seed": per_run,
-                        "spread_of_means": spread(means),
-                        "largest_seed_spread": max(spread(list(seed))
-                                                   for seed in zip(*per_run))}
-            found.append(entry)
-    return found
+    """Each start's replicate sets of two runs or more (`set_entry`)."""
+    return [set_entry(start, members) for start in STARTS
+            for members in replicate_sets(runs, start) if len(members) > 1]
 
 
 def markdown(record: dict) -> str:

@@ -33,7 +33,8 @@ from tcrl_jax.logging import WALL_KEY  # noqa: E402
 
 
 def logged_rows(metrics: pathlib.Path) -> dict[tuple[int, int], dict]:
-    """metrics.csv's rows by (env steps, seed)."""
+    """metrics.csv's rows by (env steps, seed), as text: the written digits compare
+    exactly, NaN included (`logging.read_metrics`' numbers would make NaN unequal)."""
     with metrics.open() as handle:
         return {(int(r["env_steps"]), int(r["seed"])): r for r in csv.DictReader(handle)}
 
@@ -89,11 +90,11 @@ def main() -> None:
     copies = [train_copy(study, runs[args.run], f"{args.run}_replicate_{i}", args.budget_s)
               for i in range(1, args.copies + 1)]
     reference = logged_rows(collected)
+    copied = [logged_rows(p) for p in copies]
     record = {"run": args.run, "collected": str(collected.relative_to(pipeline_run.ROOT)),
               "copies": [str(p.relative_to(pipeline_run.ROOT)) for p in copies],
-              "collected_vs_copy": [compare(reference, logged_rows(p)) for p in copies],
-              "copy_1_vs_others": [compare(logged_rows(copies[0]), logged_rows(p))
-                                   for p in copies[1:]],
+              "collected_vs_copy": [compare(reference, rows) for rows in copied],
+              "copy_1_vs_others": [compare(copied[0], rows) for rows in copied[1:]],
               "collected_vs_against": {a: compare(reference, logged_rows(pathlib.Path(a)))
                                        for a in args.against},
               "command": "python experiments/replicate_tcrl.py " + " ".join(sys.argv[1:]),

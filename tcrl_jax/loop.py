@@ -307,12 +307,18 @@ class EvaluationsAlongside(SeparateEvaluations):
         return bool(self._started)
 
 
-def evaluation_slots(schedule: "Schedule", envs: int, episode_length: int) -> int:
+def evaluation_slots(schedule: "Schedule", envs: int, episode_length: int,
+                     restarted: int = 0) -> int:
     """Evaluations in progress at once alongside training: those started while one
-    runs its episode (`episode_length` steps of `envs` environments per agent)."""
+    runs its episode (`episode_length` steps of `envs` environments per agent). The
+    `restarted` ones a resume starts again start at once and end together, as that one
+    does: a slot more for each beyond the first. A resume with none or one (a stop's
+    checkpoint holds the one in flight) thus has a fresh start's slots, so its program
+    is the one jax's compile cache holds (one slot more made every such resume compile
+    its chunk again: 67 s of an H100 call, 2026-12-24)."""
     spacing = max(schedule.eval_every or schedule.total_steps,
                   schedule.collects_per_call * schedule.steps_per_collect)
-    return math.ceil(episode_length * envs / spacing) + 1
+    return math.ceil(episode_length * envs / spacing) + 1 + max(restarted - 1, 0)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
@@ -418,15 +424,8 @@ def run_stage(stage_dir: pathlib.Path, name: str, trainer, env, eval_env, schedu
         last_return[:] = [r["episode_return"] for r in latest]
         wall_before = float(latest[-1].get(WALL_KEY, 0.0))
     if schedule.eval_alongside:
-        # The evaluations a resume starts again start at once and end together, as the
-        # one the slots count beside those started during its episode: a slot more for
-        # each beyond the first. A resume with none or one (a stop's checkpoint holds
-        # the one in flight) thus runs a fresh start's program, which jax's compile cache
-        # then holds; one slot more made every such resume compile its chunk again (67 s
-        # of an H100 call, 2026-12-24).
         evaluator = EvaluationsAlongside(trainer, eval_env, state.policy(), evaluation_slots(
-            schedule, envs_per_agent(env), env_episode_length(eval_env))
-            + max(len(evaluating) - 1, 0))
+            schedule, envs_per_agent(env), env_episode_length(eval_env), len(evaluating)))
     else:
         evaluator = SeparateEvaluations(trainer, eval_env)
 
