@@ -23,6 +23,11 @@ export TCRL_COMMIT XLA_PYTHON_CLIENT_PREALLOCATE=false
 # which the device keeps between the calls of a warm machine: a resume reads its programs
 # back instead of compiling them again (a minute or more of every call of 2026-12-24).
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/experiments/runs/xla_cache}
+# CACHE_KEY_LOG=1: jax logs the parts of each program's cache key, so that two calls' logs
+# show why one missed the other's programs (experiments/cache_keys.py A.txt B.txt).
+if [[ ${CACHE_KEY_LOG:-} == 1 ]]; then
+  export JAX_DEBUG_LOG_MODULES=jax._src.cache_key,jax._src.compiler
+fi
 python=${PYTHON:-python3}
 wheels=${WHEELS:-experiments/runs/whl_min}
 if compgen -G "$wheels/*.whl" > /dev/null; then

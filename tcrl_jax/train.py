@@ -16,6 +16,7 @@ import dataclasses
 import os
 import pathlib
 import sys
+import time
 from typing import Callable, Sequence
 
 import jax
@@ -53,16 +54,20 @@ def run_stages(config: config_lib.Config, run_dir: pathlib.Path,
     (stopping.py) ends the run with stopping.Stopped once that stage has finished, if
     stages remain."""
     for index, (name, run) in enumerate(stages):
+        started = time.perf_counter()
         if name == "report" and not sharding.is_primary():
             summary = {}  # the report reads files and computes nothing on the devices
         else:
             summary = run(config, run_dir)
         sharding.barrier(f"stage {name}")  # the next stage reads what process 0 wrote
+        # This process's time in the stage, its setup and final evaluations included
+        # (metrics.csv's wall_s counts the training alone): a device call's idle minutes.
+        took = f"{time.perf_counter() - started:.1f} s here"
         final = summary.get("final_eval_return_deterministic")
         if final is None:
-            print(f"# {name} stage done")
+            print(f"# {name} stage done ({took})")
         else:
-            print(f"# {name} stage done: {summary['env_steps']:,} env steps, final "
+            print(f"# {name} stage done ({took}): {summary['env_steps']:,} env steps, final "
                   f"deterministic evaluation return {final['mean']:.2f} ± {final['std']:.2f} "
                   f"over {summary['num_seeds']} seed(s)")
         signum = stopping.asked() if index + 1 < len(stages) else 0

@@ -203,6 +203,26 @@ def test_a_signal_no_loop_saw_stops_the_run_once_its_stage_finished(tmp_path, si
     assert ran == ["authorized", "tcrl"][: 1 if stops_after else 2]
 
 
+def test_each_stage_done_line_gives_this_processs_time_in_it(tmp_path, monkeypatch, capsys):
+    """The time a stage took here, its setup included: a device call's minutes outside
+    metrics.csv's wall_s read off its log."""
+    from types import SimpleNamespace
+
+    from tcrl_jax import train
+
+    clock = iter([10.0, 12.5, 20.0, 83.0])  # each stage's start and end
+    monkeypatch.setattr(train.time, "perf_counter", lambda: next(clock))
+    final = {"mean": 1.0, "std": 0.0}
+    stages = [("randomization", lambda config, run_dir: {}),
+              ("tcrl", lambda config, run_dir: {"env_steps": 4096, "num_seeds": 2,
+                                                "final_eval_return_deterministic": final})]
+    train.run_stages(SimpleNamespace(stage=""), tmp_path, stages)
+    assert capsys.readouterr().out.splitlines() == [
+        "# randomization stage done (2.5 s here)",
+        "# tcrl stage done (63.0 s here): 4,096 env steps, final deterministic evaluation "
+        "return 1.00 ± 0.00 over 2 seed(s)"]
+
+
 def test_fixed_fields_stay_out_of_checkpoints_and_a_resume_sets_them_again(
         tmp_path, monkeypatch):
     through, template = run_tcrl(tmp_path / "through")
