@@ -1,5 +1,5 @@
-"""Why a process missed jax's compile cache: the parts of each program's cache key, from
-the logs of two processes, and the parts that differ between them.
+"""Why a process missed jax's compile cache: the programs two processes compiled, paired
+by what they compute, and the parts of their cache keys that differ.
 
     JAX_DEBUG_LOG_MODULES=jax._src.cache_key,jax._src.compiler python -m tcrl_jax.train ... > A.log 2>&1
     ... the same for the second process > B.log ...
@@ -7,47 +7,74 @@ the logs of two processes, and the parts that differ between them.
 
 jax logs, for every program it compiles with a cache, the hash of each part of its key
 (`get_cache_key hash of serialized <part>`) and then the key with the program's name
-(`cache hit` / `CACHE MISS for '<name>' with key '<key>'`). For each program name both
-logs compiled, this prints the keys of its last compilation in each and, where they
-differ, which parts do ("computation" is the program itself, without its source
-locations; "compile_options" includes the cache folder's path). Found on the 2-core CPU,
-2026-12-25: two processes with the same program but different cache folders differ in
-compile_options alone.
+(`cache hit` / `CACHE MISS for '<name>' with key '<key>'`). The `computation` part is the
+program itself, without its source locations; a name is compiled many times over (each
+stage, each shape), so compilations pair by name and computation. For each program name
+this prints how many of its computations both logs compiled under equal keys, the key
+parts that differ for those under different keys (`compile_options` holds, among others,
+the cache folder's path), and how many computations one log alone compiled (another
+shape, sharding or program: what a miss compiled that the other process did not).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import dataclasses
 import pathlib
 import re
 
 PART = re.compile(r"get_cache_key hash of serialized (.+?): ([0-9a-f]+)\s*$")
 KEY = re.compile(r"(?:cache hit|CACHE MISS) for '([^']+)' with key '([^']+)'", re.IGNORECASE)
+LOGGING = "JAX_DEBUG_LOG_MODULES=jax._src.cache_key,jax._src.compiler"
 
 
-def program_keys(text: str) -> dict[str, dict]:
-    """Per program name, its last compilation's key and key parts ({part: hash})."""
-    programs: dict[str, dict] = {}
+@dataclasses.dataclass(frozen=True)
+class Compilation:
+    """One program jax compiled (or read back): its name, cache key and the key's parts."""
+    name: str
+    key: str
+    parts: dict[str, str]
+
+
+def compilations(text: str) -> list[Compilation]:
+    """The compilations of a log, in order; each key's parts are the lines before it."""
+    found: list[Compilation] = []
     parts: dict[str, str] = {}
     for line in text.splitlines():
-        if found := PART.search(line):
-            parts[found.group(1)] = found.group(2)
-        elif found := KEY.search(line):
-            if not parts:
-                raise SystemExit(f"a cache key without its parts ({found.group(1)}): log "
-                                 "with JAX_DEBUG_LOG_MODULES=jax._src.cache_key,jax._src.compiler")
-            programs[found.group(1)] = {"key": found.group(2), "parts": parts}
+        if part := PART.search(line):
+            parts[part.group(1)] = part.group(2)
+        elif key := KEY.search(line):
+            if "computation" not in parts:
+                raise SystemExit(f"the cache key of {key.group(1)} without its parts: log with "
+                                 f"{LOGGING}")
+            found.append(Compilation(key.group(1), key.group(2), parts))
             parts = {}
-    return programs
+    return found
 
 
-def differences(first: dict[str, dict], second: dict[str, dict]) -> dict[str, list[str]]:
-    """Per program both compiled with different keys, the key parts that differ."""
-    return {name: sorted(part for part in first[name]["parts"].keys()
-                         | second[name]["parts"].keys()
-                         if first[name]["parts"].get(part) != second[name]["parts"].get(part))
-            for name in sorted(first.keys() & second.keys())
-            if first[name]["key"] != second[name]["key"]}
+def compare(first: list[Compilation], second: list[Compilation]) -> dict[str, dict]:
+    """Per program name: `same` (computations both compiled under an equal key),
+    `differ` (the key parts that differ, per computation both compiled under other
+    keys), `only_first` and `only_second` (computations one log alone compiled)."""
+    def by_computation(found):
+        table = collections.defaultdict(dict)
+        for compilation in found:
+            table[compilation.name].setdefault(compilation.parts["computation"], compilation)
+        return table
+
+    ones, twos = by_computation(first), by_computation(second)
+    result = {}
+    for name in sorted(ones.keys() | twos.keys()):
+        one, two = ones.get(name, {}), twos.get(name, {})
+        both = one.keys() & two.keys()
+        result[name] = {
+            "same": sum(one[c].key == two[c].key for c in both),
+            "differ": [sorted(part for part in one[c].parts.keys() | two[c].parts.keys()
+                              if one[c].parts.get(part) != two[c].parts.get(part))
+                       for c in sorted(both) if one[c].key != two[c].key],
+            "only_first": len(one.keys() - both), "only_second": len(two.keys() - both)}
+    return result
 
 
 def main() -> None:
@@ -55,21 +82,20 @@ def main() -> None:
     parser.add_argument("logs", nargs=2, type=pathlib.Path)
     parser.add_argument("--program", help="only this program name (e.g. jit_train_chunk)")
     args = parser.parse_args()
-    first, second = (program_keys(path.read_text(errors="replace")) for path in args.logs)
+    first, second = (compilations(path.read_text(errors="replace")) for path in args.logs)
     for path, found in zip(args.logs, (first, second)):
         if not found:
-            raise SystemExit(f"{path}: no cache keys logged; run it with "
-                             "JAX_DEBUG_LOG_MODULES=jax._src.cache_key,jax._src.compiler")
-    names = sorted(first.keys() & second.keys())
+            raise SystemExit(f"{path}: no cache keys logged; run it with {LOGGING}")
+    compared = compare(first, second)
     if args.program:
-        if args.program not in names:
-            raise SystemExit(f"--program {args.program}: not compiled in both logs; "
-                             f"both compiled: {names}")
-        names = [args.program]
-    differ = differences(first, second)
-    for name in names:
-        print(f"{name}: " + (f"differs in {', '.join(differ[name])}" if name in differ
-                             else "same key"))
+        if args.program not in compared:
+            raise SystemExit(f"--program {args.program}: compiled in neither log; compiled: "
+                             f"{sorted(compared)}")
+        compared = {args.program: compared[args.program]}
+    for name, counts in compared.items():
+        differ = "; ".join(", ".join(parts) for parts in counts["differ"]) or "none"
+        print(f"{name}: {counts['same']} same; other keys: {differ}; only in the first log: "
+              f"{counts['only_first']}, only in the second: {counts['only_second']}")
 
 
 if __name__ == "__main__":

@@ -60,14 +60,15 @@ def run_stages(config: config_lib.Config, run_dir: pathlib.Path,
         else:
             summary = run(config, run_dir)
         sharding.barrier(f"stage {name}")  # the next stage reads what process 0 wrote
-        # This process's time in the stage, its setup and final evaluations included
-        # (metrics.csv's wall_s counts the training alone): a device call's idle minutes.
-        took = f"{time.perf_counter() - started:.1f} s here"
+        # This process's time in the stage: its setup, final evaluations and the wait at
+        # the barrier included (metrics.csv's wall_s counts the training alone), so that
+        # a device call's minutes outside training read off its log.
+        time_here = f"{time.perf_counter() - started:.1f} s here"
         final = summary.get("final_eval_return_deterministic")
         if final is None:
-            print(f"# {name} stage done ({took})")
+            print(f"# {name} stage done ({time_here})")
         else:
-            print(f"# {name} stage done ({took}): {summary['env_steps']:,} env steps, final "
+            print(f"# {name} stage done ({time_here}): {summary['env_steps']:,} env steps, final "
                   f"deterministic evaluation return {final['mean']:.2f} ± {final['std']:.2f} "
                   f"over {summary['num_seeds']} seed(s)")
         signum = stopping.asked() if index + 1 < len(stages) else 0

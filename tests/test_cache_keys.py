@@ -1,11 +1,13 @@
-"""experiments/cache_keys.py: a program's key parts from jax's log, and which differ."""
+"""experiments/cache_keys.py: compilations from jax's log, paired by what they compute."""
 
 import pathlib
+import subprocess
 import sys
 
 import pytest
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+EXPERIMENTS = pathlib.Path(__file__).resolve().parent.parent / "experiments"
+sys.path.insert(0, str(EXPERIMENTS))
 
 import cache_keys  # noqa: E402
 
@@ -25,24 +27,45 @@ def _log(*programs: tuple[str, str, dict[str, str]], hit: bool = False) -> str:
     return "\n".join(lines)
 
 
-def test_the_parts_that_differ_are_named_and_equal_keys_are_left_out():
-    same = {"computation": "c1", "compile_options": "0a", "XLA flags": "e3"}
-    moved = dict(same, compile_options="0b")  # another cache folder: the options differ
-    first = cache_keys.program_keys(_log(("jit_train_chunk", "aa", same), ("jit_init", "bb", same)))
-    second = cache_keys.program_keys(_log(("jit_train_chunk", "cc", moved), ("jit_init", "bb", same),
-                                          ("jit_flush", "dd", same), hit=True))
-    assert first["jit_train_chunk"] == {"key": "jit_train_chunk-aa", "parts": same}
-    assert cache_keys.differences(first, second) == {"jit_train_chunk": ["compile_options"]}
+def _parts(computation: str, options: str = "0a") -> dict[str, str]:
+    return {"computation": computation, "compile_options": options, "XLA flags": "e3"}
 
 
-def test_a_program_compiled_twice_keeps_its_last_key():
-    first = cache_keys.program_keys(_log(("jit_train_chunk", "aa", {"computation": "c1"}),
-                                         ("jit_train_chunk", "bb", {"computation": "c2"})))
-    assert first == {"jit_train_chunk": {"key": "jit_train_chunk-bb",
-                                         "parts": {"computation": "c2"}}}
+def test_compilations_pair_by_computation_and_name_the_parts_that_differ():
+    # A name compiled for two stages (c1, c2) in the first process, for the second
+    # stage alone, under other options (another cache folder), and for a new shape
+    # (c3) in the second.
+    first = cache_keys.compilations(_log(("jit_train_chunk", "aa", _parts("c1")),
+                                         ("jit_train_chunk", "bb", _parts("c2")),
+                                         ("jit_init", "cc", _parts("d1"))))
+    second = cache_keys.compilations(_log(("jit_train_chunk", "dd", _parts("c2", "0b")),
+                                          ("jit_train_chunk", "ee", _parts("c3")),
+                                          ("jit_init", "cc", _parts("d1")), hit=True))
+    assert first[1] == cache_keys.Compilation("jit_train_chunk", "jit_train_chunk-bb",
+                                              _parts("c2"))
+    assert cache_keys.compare(first, second) == {
+        "jit_init": {"same": 1, "differ": [], "only_first": 0, "only_second": 0},
+        "jit_train_chunk": {"same": 0, "differ": [["compile_options"]], "only_first": 1,
+                            "only_second": 1}}
+
+
+def test_the_command_prints_one_program_and_refuses_one_neither_log_compiled(tmp_path):
+    for name, options in (("a.log", "0a"), ("b.log", "0b")):
+        (tmp_path / name).write_text(_log(("jit_train_chunk", options, _parts("c1", options))))
+
+    def run(*extra):
+        return subprocess.run([sys.executable, str(EXPERIMENTS / "cache_keys.py"),
+                               str(tmp_path / "a.log"), str(tmp_path / "b.log"), *extra],
+                              capture_output=True, text=True)
+
+    assert run("--program", "jit_train_chunk").stdout == (
+        "jit_train_chunk: 0 same; other keys: compile_options; only in the first log: 0, "
+        "only in the second: 0\n")
+    refused = run("--program", "jit_flush")
+    assert refused.returncode != 0 and "--program jit_flush: compiled in neither log" in refused.stderr
 
 
 def test_a_log_without_the_key_parts_is_refused():
     with pytest.raises(SystemExit, match="JAX_DEBUG_LOG_MODULES"):
-        cache_keys.program_keys("DEBUG:jax._src.compiler:Persistent compilation cache hit for "
+        cache_keys.compilations("DEBUG:jax._src.compiler:Persistent compilation cache hit for "
                                 "'jit_x' with key 'jit_x-aa'")

@@ -211,7 +211,7 @@ def test_each_stage_done_line_gives_this_processs_time_in_it(tmp_path, monkeypat
     from tcrl_jax import train
 
     clock = iter([10.0, 12.5, 20.0, 83.0])  # each stage's start and end
-    monkeypatch.setattr(train.time, "perf_counter", lambda: next(clock))
+    monkeypatch.setattr(train, "time", SimpleNamespace(perf_counter=lambda: next(clock)))
     final = {"mean": 1.0, "std": 0.0}
     stages = [("randomization", lambda config, run_dir: {}),
               ("tcrl", lambda config, run_dir: {"env_steps": 4096, "num_seeds": 2,
