@@ -12,9 +12,22 @@
 # PERFORMANCE.md) and packs each run it touched into $OUT/<run>.tgz. The log goes to
 # $OUT/<study>.txt, nvidia-smi's reading once a minute to $OUT/smi.txt.
 # Without <run>, every run of the study, in its order.
+#
+#   command: TCRL_COMMIT=<hash> bash experiments/device_call.sh --python <script> [<arg> ...]
+#
+# runs an experiments script instead (e.g. replicate_tcrl.py with --unpack-dir
+# experiments/carry --out $OUT), with the same wheels and cache; its log goes to
+# $OUT/<script's name>.txt.
 set -euo pipefail
-study=${1:?usage: device_call.sh <study> [<run> ...]}
+usage="usage: device_call.sh <study> [<run> ...] | --python <script> [<arg> ...]"
+study=${1:?$usage}
 shift
+script=""
+if [[ $study == --python ]]; then
+  script=${1:?$usage}
+  shift
+  study=$(basename "$script" .py)
+fi
 : "${OUT:?OUT names the folder whose files come back (the device tool sets it)}"
 # The device's copy of the tree has no usable .git: provenance.json takes the commit from here.
 : "${TCRL_COMMIT:?TCRL_COMMIT names the commit the call runs (git rev-parse --short HEAD)}"
@@ -41,11 +54,15 @@ if command -v nvidia-smi > /dev/null; then
   done >> "$OUT/smi.txt" 2>&1 &
   trap 'kill $! 2> /dev/null || true' EXIT
 fi
-runs=()
-if (($#)); then runs=(--runs "$@"); fi
 status=0
-"$python" experiments/studies.py run "$study" "${runs[@]}" --unpack-dir experiments/carry \
-  --tar-dir "$OUT" --budget-s "${BUDGET:-520}" > "$OUT/$study.txt" 2>&1 || status=$?
+if [[ -n $script ]]; then
+  "$python" "$script" "$@" > "$OUT/$study.txt" 2>&1 || status=$?
+else
+  runs=()
+  if (($#)); then runs=(--runs "$@"); fi
+  "$python" experiments/studies.py run "$study" "${runs[@]}" --unpack-dir experiments/carry \
+    --tar-dir "$OUT" --budget-s "${BUDGET:-520}" > "$OUT/$study.txt" 2>&1 || status=$?
+fi
 # What the tool's output_tail should show: each stage's last progress line and the tables.
 grep -E '^\[|^#|^\|' "$OUT/$study.txt" | tail -n 40 || true
 exit "$status"

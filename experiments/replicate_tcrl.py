@@ -3,7 +3,7 @@ names, and compare the logged rows with the run's collected ones.
 
     python experiments/replicate_tcrl.py --study readings_hopper_paper \
         --run readings_hopper_paper_per_group_critic_statistics_no_bonus_lam_1e-4 \
-        --copies 2 --budget-s 420 --tag hopper_lam_1e-4_cpu
+        --copies 2 --budget-s 420 --tag hopper_lam_1e-4_cpu [--unpack-dir experiments/carry]
 
 Each copy, `<run>_replicate_<i>` in experiments/runs/, takes the run's first stages from
 the study's sources and reference, as the run did (never from the run itself, whose TCRL
@@ -73,6 +73,8 @@ def main() -> None:
     parser.add_argument("--copies", type=int, default=2)
     parser.add_argument("--budget-s", type=float, default=420.0)
     parser.add_argument("--against", nargs="*", default=[], metavar="METRICS_CSV")
+    parser.add_argument("--unpack-dir", default="", help="restore the study's carried runs "
+                        "from DIR/<name>.tgz first (a device call's fresh machine)")
     parser.add_argument("--tag", required=True)
     parser.add_argument("--out", default=str(common.RESULTS))
     args = parser.parse_args()
@@ -87,6 +89,8 @@ def main() -> None:
             raise SystemExit(f"{path}: no such metrics.csv (the run's TCRL stage collected?)")
     if args.copies < 1:
         raise SystemExit(f"--copies {args.copies}: at least 1")
+    if args.unpack_dir:
+        studies.unpack_carried(study, pathlib.Path(args.unpack_dir))
     copies = [train_copy(study, runs[args.run], f"{args.run}_replicate_{i}", args.budget_s)
               for i in range(1, args.copies + 1)]
     reference = logged_rows(collected)

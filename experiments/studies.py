@@ -883,6 +883,16 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def unpack_carried(study: Study, folder: pathlib.Path) -> None:
+    """Restore each run the study's runs start from or are (its sources, its reference,
+    its runs, in that order: a carried archive leaves out the stages it copied from an
+    earlier one) from `folder`/<name>.tgz, where there is one."""
+    for name in dict.fromkeys(r.name for r in study_bases(study)):
+        carried = folder / f"{name}.tgz"
+        if pipeline_run.archive_files(carried):
+            pipeline_run.unpack(name, carried)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("action", choices=("list", "run", "table"))
@@ -928,10 +938,8 @@ def main() -> None:
         # run too: the runs start from the stages of a source, the reference run or
         # another variant.
         study = STUDIES[args.study]
-        for name in dict.fromkeys(r.name for r in study_bases(study)):
-            carried = pathlib.Path(args.unpack_dir) / f"{name}.tgz"
-            if args.unpack_dir and pipeline_run.archive_files(carried):
-                pipeline_run.unpack(name, carried)
+        if args.unpack_dir:
+            unpack_carried(study, pathlib.Path(args.unpack_dir))
         # The reference run first: the other runs start from its stages.
         for run in sorted(study.runs, key=lambda r: r.name != study.reference.name):
             left = deadline - time.monotonic()

@@ -407,3 +407,21 @@ def test_a_paper_table_run_takes_the_source_stage_of_learning_pys_run(tmp_path, 
     _finished_stages(learned_dir, ("source",))
     run_dir = _start_copied(hopper, studies.study_bases(study), learned_dir, ("source",))
     assert json.loads((run_dir / "config.json").read_text())["algo"] == "tcrl"
+
+
+def test_unpack_carried_restores_the_studys_archives_in_its_order(tmp_path, monkeypatch):
+    """The carried runs a study's runs start from come back sources first, then its
+    reference, then its runs, each once; a run without an archive is skipped (shared by
+    `run --unpack-dir` and replicate_tcrl.py's)."""
+    study = studies.STUDIES["table6"]
+    names = [base.name for base in studies.study_bases(study)]
+    carried = {"learning_halfcheetah_gpu_paper", study.reference.name, "table6_eta_5e-5"}
+    for name in carried:
+        (tmp_path / f"{name}.tgz").write_bytes(b"")
+    unpacked = []
+    monkeypatch.setattr(studies.pipeline_run, "archive_files", lambda path: [path] if path.exists()
+                        else [])
+    monkeypatch.setattr(studies.pipeline_run, "unpack", lambda name, path: unpacked.append(name))
+    studies.unpack_carried(study, tmp_path)
+    assert unpacked == [name for name in dict.fromkeys(names) if name in carried]
+    assert unpacked[0] == "learning_halfcheetah_gpu_paper" and unpacked[1] == study.reference.name
