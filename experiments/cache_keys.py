@@ -54,13 +54,14 @@ def compilations(text: str) -> list[Compilation]:
 
 
 def compare(first: list[Compilation], second: list[Compilation]) -> dict[str, dict]:
-    """Per program name: `same` (computations both compiled under an equal key),
-    `differ` (the key parts that differ, per computation both compiled under other
-    keys), `only_first` and `only_second` (computations one log alone compiled)."""
+    """Per program name: `same` (computations both logs compiled under one key alone),
+    `differ` (per computation compiled under more than one key, across or within the
+    logs: the key parts that differ between any two of its keys), `only_first` and
+    `only_second` (computations one log alone compiled)."""
     def by_computation(found):
-        table = collections.defaultdict(dict)
+        table = collections.defaultdict(lambda: collections.defaultdict(dict))
         for compilation in found:
-            table[compilation.name].setdefault(compilation.parts["computation"], compilation)
+            table[compilation.name][compilation.parts["computation"]][compilation.key] = compilation
         return table
 
     ones, twos = by_computation(first), by_computation(second)
@@ -68,12 +69,15 @@ def compare(first: list[Compilation], second: list[Compilation]) -> dict[str, di
     for name in sorted(ones.keys() | twos.keys()):
         one, two = ones.get(name, {}), twos.get(name, {})
         both = one.keys() & two.keys()
-        result[name] = {
-            "same": sum(one[c].key == two[c].key for c in both),
-            "differ": [sorted(part for part in one[c].parts.keys() | two[c].parts.keys()
-                              if one[c].parts.get(part) != two[c].parts.get(part))
-                       for c in sorted(both) if one[c].key != two[c].key],
-            "only_first": len(one.keys() - both), "only_second": len(two.keys() - both)}
+        differ = []
+        for computation in sorted(both):
+            keyed = {**one[computation], **two[computation]}
+            if len(keyed) > 1:
+                differ.append(sorted({part for a in keyed.values() for b in keyed.values()
+                                      for part in a.parts.keys() | b.parts.keys()
+                                      if a.parts.get(part) != b.parts.get(part)}))
+        result[name] = {"same": len(both) - len(differ), "differ": differ,
+                        "only_first": len(one.keys() - both), "only_second": len(two.keys() - both)}
     return result
 
 
@@ -93,7 +97,8 @@ def main() -> None:
                              f"{sorted(compared)}")
         compared = {args.program: compared[args.program]}
     for name, counts in compared.items():
-        differ = "; ".join(", ".join(parts) for parts in counts["differ"]) or "none"
+        differ = "; ".join(", ".join(parts) or "(the logged parts are equal)"
+                           for parts in counts["differ"]) or "none"
         print(f"{name}: {counts['same']} same; other keys: {differ}; only in the first log: "
               f"{counts['only_first']}, only in the second: {counts['only_second']}")
 

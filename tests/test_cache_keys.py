@@ -49,6 +49,16 @@ def test_compilations_pair_by_computation_and_name_the_parts_that_differ():
                             "only_second": 1}}
 
 
+def test_a_computation_compiled_under_two_keys_in_one_log_is_not_counted_same():
+    """A process that read a program back once and compiled it again under other
+    options: that computation differs, though the other log's key matches one of its."""
+    first = cache_keys.compilations(_log(("jit_train_chunk", "aa", _parts("c1")),
+                                         ("jit_train_chunk", "bb", _parts("c1", "0b"))))
+    second = cache_keys.compilations(_log(("jit_train_chunk", "aa", _parts("c1")), hit=True))
+    assert cache_keys.compare(first, second)["jit_train_chunk"] == {
+        "same": 0, "differ": [["compile_options"]], "only_first": 0, "only_second": 0}
+
+
 def test_the_command_prints_one_program_and_refuses_one_neither_log_compiled(tmp_path):
     for name, options in (("a.log", "0a"), ("b.log", "0b")):
         (tmp_path / name).write_text(_log(("jit_train_chunk", options, _parts("c1", options))))

@@ -410,12 +410,13 @@ def test_a_paper_table_run_takes_the_source_stage_of_learning_pys_run(tmp_path, 
 
 
 def test_unpack_carried_restores_the_studys_archives_in_its_order(tmp_path, monkeypatch):
-    """The carried runs a study's runs start from come back sources first, then its
-    reference, then its runs, each once; a run without an archive is skipped (shared by
-    `run --unpack-dir` and replicate_tcrl.py's)."""
-    study = studies.STUDIES["table6"]
-    names = [base.name for base in studies.study_bases(study)]
-    carried = {"learning_halfcheetah_gpu_paper", study.reference.name, "table6_eta_5e-5"}
+    """The carried runs a study's runs start from come back in the study's order (its
+    sources, its reference, its runs; here the reference sorts after its readings), each
+    once; a run without an archive is skipped (shared by `run --unpack-dir` and
+    replicate_tcrl.py's)."""
+    study = studies.STUDIES["readings_hopper_fast"]
+    carried = ["table1_hopper_fast", "readings_hopper_fast_beta_1_eta_3e-4",
+               "readings_hopper_fast_beta_1_eta_3e-4_reset_log_std"]
     for name in carried:
         (tmp_path / f"{name}.tgz").write_bytes(b"")
     unpacked = []
@@ -423,5 +424,4 @@ def test_unpack_carried_restores_the_studys_archives_in_its_order(tmp_path, monk
                         else [])
     monkeypatch.setattr(studies.pipeline_run, "unpack", lambda name, path: unpacked.append(name))
     studies.unpack_carried(study, tmp_path)
-    assert unpacked == [name for name in dict.fromkeys(names) if name in carried]
-    assert unpacked[0] == "learning_halfcheetah_gpu_paper" and unpacked[1] == study.reference.name
+    assert study.reference.name == "table1_hopper_fast" and unpacked == carried
