@@ -135,6 +135,10 @@ class Checkpoints:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
+    def steps(self) -> list[int]:
+        """The steps of the checkpoints kept, oldest first."""
+        return sorted(self._manager.all_steps())
+
     def save(self, step: int, state, unlogged: dict | None = None,
              unlogged_policies=None) -> None:
         """Save `state` and its `policy()` at `step`, blocking until written; with the
