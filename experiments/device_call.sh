@@ -26,9 +26,9 @@ script=""
 if [[ $study == --python ]]; then
   script=${1:?$usage}
   shift
-  study=$(basename "$script" .py)
 fi
 : "${OUT:?OUT names the folder whose files come back (the device tool sets it)}"
+log=$OUT/$(basename "${script:-$study}" .py).txt
 # The device's copy of the tree has no usable .git: provenance.json takes the commit from here.
 : "${TCRL_COMMIT:?TCRL_COMMIT names the commit the call runs (git rev-parse --short HEAD)}"
 export TCRL_COMMIT XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -56,13 +56,13 @@ if command -v nvidia-smi > /dev/null; then
 fi
 status=0
 if [[ -n $script ]]; then
-  "$python" "$script" "$@" > "$OUT/$study.txt" 2>&1 || status=$?
+  "$python" "$script" "$@" > "$log" 2>&1 || status=$?
 else
   runs=()
   if (($#)); then runs=(--runs "$@"); fi
   "$python" experiments/studies.py run "$study" "${runs[@]}" --unpack-dir experiments/carry \
-    --tar-dir "$OUT" --budget-s "${BUDGET:-520}" > "$OUT/$study.txt" 2>&1 || status=$?
+    --tar-dir "$OUT" --budget-s "${BUDGET:-520}" > "$log" 2>&1 || status=$?
 fi
 # What the tool's output_tail should show: each stage's last progress line and the tables.
-grep -E '^\[|^#|^\|' "$OUT/$study.txt" | tail -n 40 || true
+grep -E '^\[|^#|^\|' "$log" | tail -n 40 || true
 exit "$status"

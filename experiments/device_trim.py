@@ -53,7 +53,7 @@ def restore() -> int:
     if not ASIDE.exists():
         return 0
     count = 0
-    for top in (ASIDE / "experiments" / "carry", ASIDE / "experiments" / "results"):
+    for top in (ASIDE / CARRY.relative_to(ROOT), ASIDE / RESULTS.relative_to(ROOT)):
         for path in sorted(top.iterdir()) if top.exists() else []:
             target = ROOT / path.relative_to(ASIDE)
             if target.exists():

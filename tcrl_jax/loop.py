@@ -312,10 +312,10 @@ def evaluation_slots(schedule: "Schedule", envs: int, episode_length: int,
     """Evaluations in progress at once alongside training: those started while one
     runs its episode (`episode_length` steps of `envs` environments per agent). The
     `restarted` ones a resume starts again start at once and end together, as that one
-    does: a slot more for each beyond the first. A resume with none or one (a stop's
-    checkpoint holds the one in flight) thus has a fresh start's slots, so its program
-    is the one jax's compile cache holds (one slot more made every such resume compile
-    its chunk again: 67 s of an H100 call, 2026-12-24)."""
+    does: a slot more for each beyond the first, so a resume with none or one (a stop's
+    checkpoint holds the one in flight) has a fresh start's slots. (On an H100 such a
+    resume with one still compiles its chunk again, for another reason: PERFORMANCE.md,
+    Change 8.)"""
     spacing = max(schedule.eval_every or schedule.total_steps,
                   schedule.collects_per_call * schedule.steps_per_collect)
     return math.ceil(episode_length * envs / spacing) + 1 + max(restarted - 1, 0)
