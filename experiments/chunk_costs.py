@@ -10,7 +10,8 @@ one of them (its process's compilations). The rows a stopped stage's latest chec
 holds unlogged (waiting for an evaluation in flight) count as the resume will log them.
 `--in-flight STAGE` records, for each checkpoint a stage folder keeps, the evaluations it
 holds in flight: those a resume from it starts again (e.g. a call's archive, extracted).
-Writes chunk_costs_<tag>.json.
+Checkpoints are opened as a resume opens them (which clears a save a kill cut short): read
+stages no process is training. Writes chunk_costs_<tag>.json.
 """
 
 from __future__ import annotations
