@@ -173,7 +173,7 @@ def _evaluate_seeds(evaluator: Evaluation, env, policy, key, batching: str | Non
     return _map_with_env(evaluator.trainer.evaluate, env, (policy, keys), batching)
 
 
-def _evaluate_at(trainer, eval_env, policy, eval_key: jax.Array, step: int) -> dict:
+def evaluate_at(trainer, eval_env, policy, eval_key: jax.Array, step: int) -> dict:
     """`evaluate_seeds` on its own, keyed as a stage keys its evaluation at `step`, on
     the host."""
     return sharding.to_host(evaluate_seeds(trainer, eval_env, policy,
@@ -189,7 +189,7 @@ def evaluate_before_training(stage_dir: pathlib.Path, trainer, eval_env, policy,
     path = stage_dir / START_RETURNS
     if path.exists():
         return json.loads(path.read_text())
-    found = _evaluate_at(trainer, eval_env, policy, eval_key, 0)
+    found = evaluate_at(trainer, eval_env, policy, eval_key, 0)
     result = {metric: [float(v) for v in values] for metric, values in found.items()
               if metric not in ("eval_returns", "eval_lengths")}
     stage_dir.mkdir(parents=True, exist_ok=True)

@@ -111,9 +111,21 @@ def starting_policies(config: config_lib.Config, run_dir: pathlib.Path, ppo: PPO
     return jax.tree.map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *per_start)
 
 
-def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
-    """Evaluate every start on its targets, then fine-tune every start on both target
-    groups in one program; the stage summary."""
+@dataclasses.dataclass(frozen=True)
+class Attack:
+    """What the transfer stage fine-tunes and evaluates, every agent in `agents_of` order."""
+
+    ppo: PPO  # the thief's PPO, with the from-scratch settings and the attack's budget
+    env: loop.PerSeed
+    eval_env: loop.PerSeed
+    policies: dict  # each agent's starting policy (`starting_policies`)
+    keys: jax.Array  # each agent's training key
+    eval_key: jax.Array  # the evaluations' key (step s: folded with s)
+
+
+def prepare_attack(config: config_lib.Config, run_dir: pathlib.Path) -> Attack:
+    """The transfer stage's inputs, its targets drawn once and kept in
+    `run_dir`/transfer/TARGETS (a later call reads them back)."""
     drawn = {group: [d.to_json() for d in found]
              for group, found in target_domains(config).items()}
     recorded = record_or_reuse_json(run_dir / "transfer" / TARGETS, drawn, ValueError,
@@ -125,6 +137,16 @@ def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict
                                      total_env_steps=config.transfer.budget(config.ppo))
     meta = config.checkpoint_meta("ppo")
     ppo = PPO(ppo_config, meta.observation_size, meta.action_size, config.env.num_source_envs)
+    num_agents = len(STARTS) * len(GROUPS) * config.seeds
+    keys, eval_key = loop.keys_for_seeds(config.seed + 30, num_agents)
+    return Attack(ppo, env, eval_env, starting_policies(config, run_dir, ppo), keys, eval_key)
+
+
+def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict:
+    """Evaluate every start on its targets, then fine-tune every start on both target
+    groups in one program; the stage summary."""
+    attack = prepare_attack(config, run_dir)
+    ppo_config = attack.ppo.config
     spc = ppo_config.steps_per_collect
     # Host syncs no further apart than the evaluations: the curves' resolution.
     eval_every = config.transfer.resolved_eval_every(config.eval_every)
@@ -132,9 +154,9 @@ def run_transfer_stage(config: config_lib.Config, run_dir: pathlib.Path) -> dict
     schedule = loop.Schedule(ppo_config.num_collects, per_call, spc, eval_every,
                              config.checkpoint_every,
                              config.checkpoint_env_state, config.eval_alongside())
-    num_agents = len(STARTS) * len(GROUPS) * config.seeds
-    keys, eval_key = loop.keys_for_seeds(config.seed + 30, num_agents)
-    policies = starting_policies(config, run_dir, ppo)
-    loop.evaluate_before_training(run_dir / "transfer", ppo, eval_env, policies, eval_key)
-    return loop.run_stage(run_dir / "transfer", "transfer", ppo, env, eval_env, schedule,
-                          config.checkpoint_meta("ppo", num_agents), keys, eval_key, policies)
+    loop.evaluate_before_training(run_dir / "transfer", attack.ppo, attack.eval_env,
+                                  attack.policies, attack.eval_key)
+    return loop.run_stage(run_dir / "transfer", "transfer", attack.ppo, attack.env,
+                          attack.eval_env, schedule,
+                          config.checkpoint_meta("ppo", len(attack.keys)), attack.keys,
+                          attack.eval_key, attack.policies)

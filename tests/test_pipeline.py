@@ -699,3 +699,63 @@ def test_stage_times_name_copied_stages_and_order_rounds_by_number(tmp_path):
         None, 5.0, pytest.approx(20.0))
     assert "| source | 1 | 100 | copied from table1_hopper_fast |  |" in "\n".join(
         report.stage_table([source, tcrl]))
+
+
+def test_repeat_evaluation_gives_back_the_recorded_step_0_returns(finished_run, tmp_path,
+                                                                  monkeypatch, capsys):
+    # transfer.prepare_attack rebuilds the stage's policies, targets and keys; on one
+    # machine the step-0 evaluation then repeats to the bit, as recorded and between calls.
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+    import repeat_evaluation
+
+    def run(tag, *extra):
+        monkeypatch.setattr(sys, "argv", ["repeat_evaluation.py", "--run", str(finished_run),
+                                          "--repeats", "2", "--tag", tag,
+                                          "--out", str(tmp_path), *extra])
+        repeat_evaluation.main()
+        return json.loads((tmp_path / f"repeat_evaluation_{tag}.json").read_text())
+
+    first = run("first")
+    recorded = json.loads((finished_run / "transfer" / loop.START_RETURNS).read_text())
+    assert len(first["repeats"]) == 2
+    for repeat in first["repeats"]:
+        assert repeat["against_first_repeat"]["envs_identical"] == \
+            repeat["against_first_repeat"]["envs"] > 0
+        for metric in repeat_evaluation.COMPARED:
+            assert repeat[metric] == recorded[metric]
+            assert repeat["against_record"][metric]["agents_equal"] == 12
+    second = run("second", "--against", str(tmp_path / "repeat_evaluation_first.json"))
+    assert second["against"]["envs_identical"] == second["against"]["envs"]
+    assert "environments identical" in capsys.readouterr().out
+
+
+def test_repeat_evaluation_counts_differing_bits_and_refuses_another_shape():
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+    import repeat_evaluation
+
+    first = np.array([[1.0, -0.0, 3.0], [np.nan, 5.0, 6.0]], np.float32)
+    repeat = first.copy()
+    repeat[0, 1] = 0.0  # equal as numbers, not as bits
+    repeat[1, 2] = 6.5
+    found = repeat_evaluation.against_first(first, repeat)
+    assert found == {"envs_identical": 4, "envs": 6, "agents_identical": 0,
+                     "max_abs_difference": 0.5, "max_relative_difference": 0.5 / 6.0}
+    repeat[1, 0] = 4.0  # a number where the first was NaN
+    assert repeat_evaluation.against_first(first, repeat)["max_abs_difference"] == np.inf
+    assert repeat_evaluation.against_first(first, first)["agents_identical"] == 2
+    with pytest.raises(ValueError, match="not the same evaluation"):
+        repeat_evaluation.against_first(first, repeat[:1])
+    record = {"eval_return_deterministic": [1.0, 2.0], "eval_return_stochastic": [3.0, 4.0]}
+    now = {"eval_return_deterministic": np.float32([1.0, 2.5]),
+           "eval_return_stochastic": np.float32([3.0, 4.0])}
+    compared = repeat_evaluation.against_record(now, record)
+    assert compared["eval_return_deterministic"] == {
+        "agents_equal": 1, "agents": 2, "max_relative_difference": 0.25}
+    assert compared["eval_return_stochastic"]["agents_equal"] == 2
+    with pytest.raises(ValueError, match="not the run's transfer stage"):
+        repeat_evaluation.against_record({**now, "eval_return_stochastic": np.float32([3.0])},
+                                         record)

@@ -1,0 +1,157 @@
+"""Does one device repeat an evaluation to the bit? Evaluate a run's transfer starts again.
+
+    python experiments/repeat_evaluation.py --run table6_eta_5e-5 --repeats 3 \
+        --tag halfcheetah_h100 [--study table6 --unpack-dir experiments/carry] [--out DIR]
+
+The transfer stage's step-0 evaluation (every start's policy on its targets, before any
+fine-tune: `transfer.prepare_attack`, `loop.evaluate_at` at step 0) has no training in
+it: the same policies, targets and keys, one compiled program. The script runs it
+`--repeats` times in this process and compares every environment's return with the
+first repeat's, bit for bit, and each agent's mean with what the run recorded
+(`transfer/start_returns.json`, from the process that ran the stage), and with
+`--against`, every environment's return with another process's first repeat (this
+script's JSON: another process, or another XLA setting, on the same machine). Repeats that
+differ within one process point at the device's order of floating-point sums (e.g. GPU
+atomics); repeats that agree with each other but not with the record point at the
+process (its compiled program, its autotuning) or at another device. Run it once more
+with `XLA_FLAGS=--xla_gpu_deterministic_ops=true` to see what XLA's deterministic mode
+changes. Writes repeat_evaluation_<tag>.json after every repeat, so a call stopped
+early keeps what it measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+
+import common  # noqa: E402
+import pipeline_run  # noqa: E402
+import studies  # noqa: E402
+
+from tcrl_jax import loop, transfer  # noqa: E402
+from tcrl_jax import config as config_lib  # noqa: E402
+
+COMPARED = ("eval_return_deterministic", "eval_return_stochastic")
+
+
+def against_first(first: np.ndarray, repeat: np.ndarray) -> dict:
+    """How `repeat`'s per-environment returns (agents x envs) differ from `first`'s:
+    environments bit-identical, agents whose every environment is, the largest
+    difference (infinite for a NaN against a number) and the largest relative to the
+    first's magnitude."""
+    if first.shape != repeat.shape:
+        raise ValueError(f"returns of shape {repeat.shape} against {first.shape}: "
+                         "not the same evaluation")
+    bits = np.dtype(f"u{first.itemsize}")
+    same = first.view(bits) == repeat.view(bits)  # bit for bit: NaN and -0.0 included
+    difference = np.abs(repeat.astype(np.float64) - first.astype(np.float64))
+    # Identical bits differ by nothing (NaN too); a NaN against a number, without bound.
+    difference = np.where(same, 0.0, np.nan_to_num(difference, nan=np.inf))
+    scale = np.maximum(np.nan_to_num(np.abs(first.astype(np.float64)), nan=1.0), 1.0)
+    return {"envs_identical": int(same.sum()), "envs": int(same.size),
+            "agents_identical": int(same.all(axis=-1).sum()),
+            "max_abs_difference": float(difference.max()),
+            "max_relative_difference": float((difference / scale).max())}
+
+
+def against_record(found: dict, recorded: dict) -> dict:
+    """Per metric of COMPARED: how many agents' means equal the recorded ones exactly
+    (both float32 values written as Python floats), and the largest relative gap."""
+    result = {}
+    for metric in COMPARED:
+        now = np.asarray(found[metric], np.float64)
+        then = np.asarray(recorded[metric], np.float64)
+        if now.shape != then.shape:
+            raise ValueError(f"{metric}: {now.shape[0]} agents here, {then.shape[0]} "
+                             "recorded: not the run's transfer stage")
+        gap = np.abs(now - then) / np.maximum(np.abs(then), 1.0)
+        result[metric] = {"agents_equal": int((now == then).sum()), "agents": int(now.size),
+                          "max_relative_difference": float(gap.max())}
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", required=True, help="a run under experiments/runs/, or a "
+                        "run folder, whose transfer stage has recorded its step-0 returns")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--study", default="", help="with --unpack-dir: the study whose "
+                        "carried runs to restore first")
+    parser.add_argument("--unpack-dir", default="")
+    parser.add_argument("--against", default="", metavar="JSON", help="another process's "
+                        "repeat_evaluation_<tag>.json of the same run, to compare with")
+    parser.add_argument("--tag", required=True)
+    parser.add_argument("--out", default=str(common.RESULTS))
+    args = parser.parse_args()
+    if args.repeats < 1:
+        raise SystemExit(f"--repeats {args.repeats}: at least 1")
+    if bool(args.study) != bool(args.unpack_dir):
+        raise SystemExit("--study and --unpack-dir go together (restore a study's carried "
+                         f"runs); got --study {args.study!r}, --unpack-dir {args.unpack_dir!r}")
+    if args.study:
+        if args.study not in studies.STUDIES:
+            raise SystemExit(f"--study {args.study!r}: allowed: {sorted(studies.STUDIES)}")
+        studies.unpack_carried(studies.STUDIES[args.study], pathlib.Path(args.unpack_dir))
+    given = pathlib.Path(args.run)
+    run_dir = given if (given / config_lib.RUN_CONFIG).exists() else \
+        pipeline_run.run_folder(args.run)
+    recorded_path = run_dir / "transfer" / loop.START_RETURNS if run_dir else None
+    if recorded_path is None or not recorded_path.exists():
+        raise SystemExit(f"--run {args.run!r}: neither a run folder nor a run under "
+                         f"{pipeline_run.RUNS} with transfer/{loop.START_RETURNS}")
+    recorded = json.loads(recorded_path.read_text())
+    other = json.loads(pathlib.Path(args.against).read_text()) if args.against else None
+    if other is not None and other.get("run") != args.run:
+        raise SystemExit(f"--against {args.against}: of run {other.get('run')!r}, "
+                         f"not {args.run!r}")
+    config = config_lib.load_run_config(str(run_dir), "transfer")
+    attack = transfer.prepare_attack(config, run_dir)
+    record = {"run": args.run, "run_folder": str(run_dir),
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "repeats": [],
+              "command": "python experiments/repeat_evaluation.py " + " ".join(sys.argv[1:]),
+              "provenance": common.provenance()}
+    first = None
+    for index in range(args.repeats):
+        start = time.perf_counter()
+        found = loop.evaluate_at(attack.ppo, attack.eval_env, attack.policies,
+                                 attack.eval_key, 0)
+        returns = np.asarray(found["eval_returns"])
+        if first is None:
+            first = returns
+            # Every float32 return written exactly, for another process's --against.
+            record["first_repeat_returns"] = returns.tolist()
+            if other is not None:
+                record["against"] = {
+                    "json": args.against, "xla_flags": other["xla_flags"],
+                    "device": other["provenance"]["device"],
+                    **against_first(np.asarray(other["first_repeat_returns"], returns.dtype),
+                                    returns)}
+        record["repeats"].append({
+            "seconds": round(time.perf_counter() - start, 2),
+            **{metric: [float(v) for v in found[metric]] for metric in COMPARED},
+            "against_first_repeat": against_first(first, returns),
+            "against_record": against_record(found, recorded)})
+        path = common.write(f"repeat_evaluation_{args.tag}", record, pathlib.Path(args.out))
+        done = record["repeats"][-1]
+        print(f"# repeat {index + 1}: {done['seconds']} s; environments identical to the "
+              f"first repeat: {done['against_first_repeat']['envs_identical']} of "
+              f"{done['against_first_repeat']['envs']}; agents equal to the record "
+              f"(deterministic): {done['against_record'][COMPARED[0]]['agents_equal']} of "
+              f"{done['against_record'][COMPARED[0]]['agents']}", flush=True)
+    if other is not None:
+        print(f"# against {args.against}: environments identical "
+              f"{record['against']['envs_identical']} of {record['against']['envs']}")
+    print(f"# -> {path}")
+
+
+if __name__ == "__main__":
+    main()
