@@ -79,6 +79,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import pipeline_run  # noqa: E402
+import study_figure  # noqa: E402
 from tcrl_jax import config as config_lib  # noqa: E402
 from tcrl_jax import pipeline, report  # noqa: E402
 from tcrl_jax.config import DomainConfig, RandomizationConfig  # noqa: E402
@@ -804,8 +805,8 @@ def ran_with(raw: dict) -> dict:
 
 def table(study_name: str, results: pathlib.Path) -> dict:
     """The study's rows (ours and the paper's), and, for a study of one run per robot
-    (Table 1), the mean ratios and the issue's goals; writes results/study_<name>.json
-    and .md."""
+    (Table 1), the mean ratios and the issue's goals; writes results/study_<name>.json,
+    .md and, as a figure (`study_figure`), .png."""
     study = STUDIES[study_name]
     rows = [{"run": run.name, "env": run.env, "overrides": list(run.overrides),
              "paper": run.paper, "ours": ours(run, results),
@@ -828,6 +829,8 @@ def table(study_name: str, results: pathlib.Path) -> dict:
             "source_within_5_percent_of_ppo": mean["source_tcrl_over_ppo"] >= 0.95}
     write_json(results / f"study_{study_name}.json", out)
     (results / f"study_{study_name}.md").write_text(markdown(out) + "\n")
+    if measured:
+        study_figure.plot(out, results / f"study_{study_name}.png")
     return out
 
 
@@ -846,7 +849,9 @@ def markdown(result: dict) -> str:
              "unauthorized targets (ratios to PPO_Random), ours / the paper's; the best "
              "copy: each seed's highest evaluation along the fine-tune, ours only; `–`: not "
              f"reported or not run yet. Written {result['written']} by "
-             f"`python experiments/studies.py table {result['study']}`.", "",
+             f"`python experiments/studies.py table {result['study']}`"
+             + (f"; as a figure: `study_{result['study']}.png`."
+                if any(row["ours"] for row in result["rows"]) else "."), "",
              "| run | overrides | " + " | ".join(k for k, _ in keys)
              + " | TCRL best copy, auth. / unauth. | TCRL/PPO source "
              "| seeds, commit, device, date |",

@@ -114,6 +114,29 @@ def test_the_fast_table1_means_its_three_robots_beside_the_papers(tmp_path):
     assert "100.00 % / 49.98 %" in (tmp_path / "study_table1_fast.md").read_text()  # hopper
 
 
+def test_the_study_figure_draws_the_measured_runs_labelled_by_what_they_vary(tmp_path):
+    import matplotlib.image
+
+    import study_figure
+
+    sweep = studies.table("table6", tmp_path)
+    assert study_figure.run_labels(sweep["rows"]) == ["tcrl.eta=1e-5", "defaults",
+                                                      "tcrl.eta=5e-5"]
+    assert study_figure.run_labels(studies.table("table1", tmp_path)["rows"]) == [
+        "halfcheetah", "hopper", "ant"]
+    # Nothing measured: no figure, and the table names none.
+    assert not (tmp_path / "study_table6.png").exists()
+    assert "as a figure" not in (tmp_path / "study_table6.md").read_text()
+    scratch = {"authorized": 100.0, "unauthorized": 300.0}
+    heights = []
+    for name in ("table6_eta_1e-5", "table6_eta_5e-5"):
+        _report(tmp_path, name, 210, 80, scratch, {"ppo": 100, "tcrl": 97})
+        studies.table("table6", tmp_path)
+        heights.append(matplotlib.image.imread(tmp_path / "study_table6.png").shape[0])
+    assert "as a figure: `study_table6.png`" in (tmp_path / "study_table6.md").read_text()
+    assert heights[1] > heights[0]  # one line per measured run, the unmeasured left out
+
+
 def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
     runs = {run.name: run for study in studies.STUDIES.values() for run in study.runs}
     two, three = ("source", "authorized"), ("source", "authorized", "randomization")
