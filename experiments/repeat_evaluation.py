@@ -15,8 +15,10 @@ differ within one process point at the device's order of floating-point sums (e.
 atomics); repeats that agree with each other but not with the record point at the
 process (its compiled program, its autotuning) or at another device. Run it once more
 with `XLA_FLAGS=--xla_gpu_deterministic_ops=true` to see what XLA's deterministic mode
-changes. Writes repeat_evaluation_<tag>.json after every repeat, so a call stopped
-early keeps what it measured.
+changes. `--nudge R` measures how far a rounding-sized change carries instead: repeat i
+evaluates every float parameter of the policies times 1 + i·R (R = 2e-7: two or three
+float32 ulps per i), the first repeat unchanged. Writes repeat_evaluation_<tag>.json
+after every repeat, so a call stopped early keeps what it measured.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import common  # noqa: E402
@@ -79,6 +82,15 @@ def against_record(found: dict, recorded: dict) -> dict:
     return result
 
 
+def nudged(policies: dict, scale: float) -> dict:
+    """`policies` with every floating-point leaf times `scale` in its own precision
+    (unchanged at 1)."""
+    if scale == 1.0:
+        return policies
+    return jax.tree.map(lambda leaf: leaf * np.asarray(scale, leaf.dtype)
+                        if np.issubdtype(leaf.dtype, np.floating) else leaf, policies)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True, help="a run under experiments/runs/, or a "
@@ -89,11 +101,17 @@ def main() -> None:
     parser.add_argument("--unpack-dir", default="")
     parser.add_argument("--against", default="", metavar="JSON", help="another process's "
                         "repeat_evaluation_<tag>.json of the same run, to compare with")
+    parser.add_argument("--nudge", type=float, default=0.0, metavar="R",
+                        help="repeat i scales the policies' float parameters by 1 + i*R "
+                        "(default 0: the same policies every repeat)")
     parser.add_argument("--tag", required=True)
     parser.add_argument("--out", default=str(common.RESULTS))
     args = parser.parse_args()
     if args.repeats < 1:
         raise SystemExit(f"--repeats {args.repeats}: at least 1")
+    if not 0 <= args.nudge < 1e-3:
+        raise SystemExit(f"--nudge {args.nudge}: from 0 to below 1e-3 (a rounding-sized "
+                         "relative change, e.g. 2e-7)")
     if bool(args.study) != bool(args.unpack_dir):
         raise SystemExit("--study and --unpack-dir go together (restore a study's carried "
                          f"runs); got --study {args.study!r}, --unpack-dir {args.unpack_dir!r}")
@@ -116,14 +134,16 @@ def main() -> None:
     config = config_lib.load_run_config(str(run_dir), "transfer")
     attack = transfer.prepare_attack(config, run_dir)
     record = {"run": args.run, "run_folder": str(run_dir),
-              "xla_flags": os.environ.get("XLA_FLAGS", ""), "repeats": [],
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "nudge": args.nudge,
+              "repeats": [],
               "command": "python experiments/repeat_evaluation.py " + " ".join(sys.argv[1:]),
               "provenance": common.provenance()}
     first = None
     for index in range(args.repeats):
         start = time.perf_counter()
-        found = loop.evaluate_at(attack.ppo, attack.eval_env, attack.policies,
-                                 attack.eval_key, 0)
+        scale = 1.0 + index * args.nudge
+        found = loop.evaluate_at(attack.ppo, attack.eval_env,
+                                 nudged(attack.policies, scale), attack.eval_key, 0)
         returns = np.asarray(found["eval_returns"])
         if first is None:
             first = returns
@@ -136,7 +156,7 @@ def main() -> None:
                     **against_first(np.asarray(other["first_repeat_returns"], returns.dtype),
                                     returns)}
         record["repeats"].append({
-            "seconds": round(time.perf_counter() - start, 2),
+            "seconds": round(time.perf_counter() - start, 2), "scale": scale,
             **{metric: [float(v) for v in found[metric]] for metric in COMPARED},
             "against_first_repeat": against_first(first, returns),
             "against_record": against_record(found, recorded)})

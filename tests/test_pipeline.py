@@ -749,6 +749,14 @@ def test_repeat_evaluation_counts_differing_bits_and_refuses_another_shape():
     assert repeat_evaluation.against_first(first, first)["agents_identical"] == 2
     with pytest.raises(ValueError, match="not the same evaluation"):
         repeat_evaluation.against_first(first, repeat[:1])
+    policies = {"params": np.float32([1.0, -3.0]), "steps": np.int32([7])}
+    assert repeat_evaluation.nudged(policies, 1.0) is policies
+    nudged = repeat_evaluation.nudged(policies, 1.0 + 2e-7)
+    assert nudged["steps"].dtype == np.int32 and nudged["steps"][0] == 7
+    assert nudged["params"].dtype == np.float32
+    np.testing.assert_array_equal(nudged["params"], policies["params"] * np.float32(1 + 2e-7))
+    ulps = nudged["params"].view(np.int32) - policies["params"].view(np.int32)
+    assert list(ulps) == [2, 3]  # float32 steps: 1.19e-7 above 1.0, 2.38e-7 at 3.0
     record = {"eval_return_deterministic": [1.0, 2.0], "eval_return_stochastic": [3.0, 4.0]}
     now = {"eval_return_deterministic": np.float32([1.0, 2.5]),
            "eval_return_stochastic": np.float32([3.0, 4.0])}
