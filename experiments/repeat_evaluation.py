@@ -10,14 +10,16 @@ it: the same policies, targets and keys, one compiled program. The script runs i
 first repeat's, bit for bit, and each agent's mean with what the run recorded
 (`transfer/start_returns.json`, from the process that ran the stage), and with
 `--against`, every environment's return with another process's first repeat (this
-script's JSON: another process, or another XLA setting, on the same machine). Repeats that
+script's JSON of the same run: another process, or another XLA setting, on the same
+machine; NaN's payload does not survive JSON, so a NaN there compares as the one NaN
+Python writes). Repeats that
 differ within one process point at the device's order of floating-point sums (e.g. GPU
 atomics); repeats that agree with each other but not with the record point at the
 process (its compiled program, its autotuning) or at another device. Run it once more
 with `XLA_FLAGS=--xla_gpu_deterministic_ops=true` to see what XLA's deterministic mode
 changes. `--nudge R` measures how far a rounding-sized change carries instead: repeat i
-evaluates every float parameter of the policies times 1 + i·R (R = 2e-7: two or three
-float32 ulps per i), the first repeat unchanged. Writes repeat_evaluation_<tag>.json
+evaluates every float parameter of the policies times 1 + i·R (R = 2e-7: 1 + R is two
+float32 steps above 1), the first repeat unchanged. Writes repeat_evaluation_<tag>.json
 after every repeat, so a call stopped early keeps what it measured.
 """
 
@@ -51,14 +53,14 @@ def against_first(first: np.ndarray, repeat: np.ndarray) -> dict:
     environments bit-identical, agents whose every environment is, the largest
     difference (infinite for a NaN against a number) and the largest relative to the
     first's magnitude."""
-    if first.shape != repeat.shape:
-        raise ValueError(f"returns of shape {repeat.shape} against {first.shape}: "
-                         "not the same evaluation")
+    if first.shape != repeat.shape or first.dtype != repeat.dtype:
+        raise ValueError(f"returns of shape {repeat.shape} ({repeat.dtype}) against "
+                         f"{first.shape} ({first.dtype}): not the same evaluation")
     bits = np.dtype(f"u{first.itemsize}")
     same = first.view(bits) == repeat.view(bits)  # bit for bit: NaN and -0.0 included
     difference = np.abs(repeat.astype(np.float64) - first.astype(np.float64))
     # Identical bits differ by nothing (NaN too); a NaN against a number, without bound.
-    difference = np.where(same, 0.0, np.nan_to_num(difference, nan=np.inf))
+    difference = np.where(same, 0.0, np.where(np.isnan(difference), np.inf, difference))
     scale = np.maximum(np.nan_to_num(np.abs(first.astype(np.float64)), nan=1.0), 1.0)
     return {"envs_identical": int(same.sum()), "envs": int(same.size),
             "agents_identical": int(same.all(axis=-1).sum()),
@@ -68,7 +70,8 @@ def against_first(first: np.ndarray, repeat: np.ndarray) -> dict:
 
 def against_record(found: dict, recorded: dict) -> dict:
     """Per metric of COMPARED: how many agents' means equal the recorded ones exactly
-    (both float32 values written as Python floats), and the largest relative gap."""
+    (both float32 values written as Python floats; NaN equals NaN), and the largest
+    relative gap (infinite for a NaN against a number)."""
     result = {}
     for metric in COMPARED:
         now = np.asarray(found[metric], np.float64)
@@ -76,8 +79,10 @@ def against_record(found: dict, recorded: dict) -> dict:
         if now.shape != then.shape:
             raise ValueError(f"{metric}: {now.shape[0]} agents here, {then.shape[0]} "
                              "recorded: not the run's transfer stage")
-        gap = np.abs(now - then) / np.maximum(np.abs(then), 1.0)
-        result[metric] = {"agents_equal": int((now == then).sum()), "agents": int(now.size),
+        equal = (now == then) | (np.isnan(now) & np.isnan(then))
+        gap = np.abs(now - then) / np.maximum(np.nan_to_num(np.abs(then), nan=1.0), 1.0)
+        gap = np.where(equal, 0.0, np.where(np.isnan(gap), np.inf, gap))
+        result[metric] = {"agents_equal": int(equal.sum()), "agents": int(now.size),
                           "max_relative_difference": float(gap.max())}
     return result
 
@@ -89,6 +94,24 @@ def nudged(policies: dict, scale: float) -> dict:
         return policies
     return jax.tree.map(lambda leaf: leaf * np.asarray(scale, leaf.dtype)
                         if np.issubdtype(leaf.dtype, np.floating) else leaf, policies)
+
+
+def read_against(path: pathlib.Path, recorded: dict) -> dict:
+    """Another process's JSON of this script, checked before anything compiles: of the
+    same run (the same recorded step-0 returns) and with its first repeat's returns."""
+    try:
+        other = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise SystemExit(f"--against {path}: not readable as JSON ({error})") from None
+    missing = [k for k in ("recorded_start_returns", "first_repeat_returns", "xla_flags",
+                           "provenance") if k not in other]
+    if missing:
+        raise SystemExit(f"--against {path}: lacks {missing}: not a repeat_evaluation "
+                         "JSON of this version")
+    if other["recorded_start_returns"] != recorded:
+        raise SystemExit(f"--against {path}: another run's (its recorded step-0 returns "
+                         f"differ from this run's transfer/{loop.START_RETURNS})")
+    return other
 
 
 def main() -> None:
@@ -109,9 +132,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.repeats < 1:
         raise SystemExit(f"--repeats {args.repeats}: at least 1")
-    if not 0 <= args.nudge < 1e-3:
-        raise SystemExit(f"--nudge {args.nudge}: from 0 to below 1e-3 (a rounding-sized "
-                         "relative change, e.g. 2e-7)")
+    if not (args.nudge == 0 or (0 < args.nudge < 1e-3
+                                and np.float32(1.0 + args.nudge) != np.float32(1.0))):
+        raise SystemExit(f"--nudge {args.nudge}: 0, or from 6e-8 (the least that changes "
+                         "1 + R in float32) to below 1e-3, e.g. 2e-7")
     if bool(args.study) != bool(args.unpack_dir):
         raise SystemExit("--study and --unpack-dir go together (restore a study's carried "
                          f"runs); got --study {args.study!r}, --unpack-dir {args.unpack_dir!r}")
@@ -127,21 +151,20 @@ def main() -> None:
         raise SystemExit(f"--run {args.run!r}: neither a run folder nor a run under "
                          f"{pipeline_run.RUNS} with transfer/{loop.START_RETURNS}")
     recorded = json.loads(recorded_path.read_text())
-    other = json.loads(pathlib.Path(args.against).read_text()) if args.against else None
-    if other is not None and other.get("run") != args.run:
-        raise SystemExit(f"--against {args.against}: of run {other.get('run')!r}, "
-                         f"not {args.run!r}")
+    other = read_against(pathlib.Path(args.against), recorded) if args.against else None
     config = config_lib.load_run_config(str(run_dir), "transfer")
     attack = transfer.prepare_attack(config, run_dir)
     record = {"run": args.run, "run_folder": str(run_dir),
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "nudge": args.nudge,
+              "repeats_requested": args.repeats, "recorded_start_returns": recorded,
+              # The first repeat's seconds include compiling the evaluation.
               "repeats": [],
               "command": "python experiments/repeat_evaluation.py " + " ".join(sys.argv[1:]),
               "provenance": common.provenance()}
     first = None
     for index in range(args.repeats):
         start = time.perf_counter()
-        scale = 1.0 + index * args.nudge
+        scale = float(np.float32(1.0 + index * args.nudge))  # as applied to float32
         found = loop.evaluate_at(attack.ppo, attack.eval_env,
                                  nudged(attack.policies, scale), attack.eval_key, 0)
         returns = np.asarray(found["eval_returns"])
@@ -152,7 +175,7 @@ def main() -> None:
             if other is not None:
                 record["against"] = {
                     "json": args.against, "xla_flags": other["xla_flags"],
-                    "device": other["provenance"]["device"],
+                    "device": other["provenance"].get("device"),
                     **against_first(np.asarray(other["first_repeat_returns"], returns.dtype),
                                     returns)}
         record["repeats"].append({

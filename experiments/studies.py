@@ -827,10 +827,15 @@ def table(study_name: str, results: pathlib.Path) -> dict:
             "authorized_ratio_at_least_paper": mean["tcrl_authorized_ratio"] >= 0.9878,
             "unauthorized_ratio_at_most_paper": mean["tcrl_unauthorized_ratio"] <= 0.5038,
             "source_within_5_percent_of_ppo": mean["source_tcrl_over_ppo"] >= 0.95}
+    figure = results / f"study_{study_name}.png"
+    if measured:
+        out["figure"] = figure.name
     write_json(results / f"study_{study_name}.json", out)
     (results / f"study_{study_name}.md").write_text(markdown(out) + "\n")
     if measured:
-        study_figure.plot(out, results / f"study_{study_name}.png")
+        study_figure.plot(out, figure)
+    else:
+        figure.unlink(missing_ok=True)  # a figure of rows no longer collected
     return out
 
 
@@ -850,8 +855,7 @@ def markdown(result: dict) -> str:
              "copy: each seed's highest evaluation along the fine-tune, ours only; `–`: not "
              f"reported or not run yet. Written {result['written']} by "
              f"`python experiments/studies.py table {result['study']}`"
-             + (f"; as a figure: `study_{result['study']}.png`."
-                if any(row["ours"] for row in result["rows"]) else "."), "",
+             + (f"; as a figure: `{result['figure']}`." if "figure" in result else "."), "",
              "| run | overrides | " + " | ".join(k for k, _ in keys)
              + " | TCRL best copy, auth. / unauth. | TCRL/PPO source "
              "| seeds, commit, device, date |",

@@ -3,8 +3,9 @@
 `studies.table` writes it beside the table, as results/study_<name>.png: per run, the
 TCRL start's final return after the fine-tune on the authorized and the unauthorized
 targets (ours beside the paper's), with PPO_Random (scratch's return, the ratios'
-denominator; the paper's where it gives one) marked; and the TCRL source return as a share of PPO's, with the issue's
-95 % goal. Runs not measured yet are left out (the table lists them).
+denominator; the paper's where it gives one) marked; and the TCRL source return as a
+share of PPO's, with the issue's 95 % goal. Runs not measured yet are left out (the
+table lists them); each run keeps the label it has among all the study's runs.
 """
 
 from __future__ import annotations
@@ -26,6 +27,14 @@ def run_labels(rows: list[dict]) -> list[str]:
             for row in rows]
 
 
+def measured_rows(result: dict) -> tuple[list[dict], list[str]]:
+    """The study's measured rows and their labels among all its rows (so that a run's
+    label does not change as the others finish)."""
+    labelled = zip(result["rows"], run_labels(result["rows"]))
+    kept = [(row, label) for row, label in labelled if row["ours"] is not None]
+    return [row for row, _ in kept], [label for _, label in kept]
+
+
 def plot(result: dict, path: pathlib.Path) -> None:
     """Write `result` (`studies.table`'s record) as a PNG at `path`: one line per
     measured run, the runs top to bottom in the study's order."""
@@ -35,8 +44,7 @@ def plot(result: dict, path: pathlib.Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    rows = [row for row in result["rows"] if row["ours"] is not None]
-    labels = run_labels(rows)
+    rows, labels = measured_rows(result)
     y = np.arange(len(rows))[::-1]
     label_inches = 0.065 * max(map(len, labels), default=10)
     fig, (returns, source) = plt.subplots(
@@ -73,5 +81,7 @@ def plot(result: dict, path: pathlib.Path) -> None:
     source.set_xlim(0, max(110, 1.1 * np.nanmax(share, initial=0)))
     source.legend(fontsize=7, loc="lower right")
     source.set_title("what TCRL training costs the owner", fontsize=9)
-    fig.suptitle(f"{result['title']}: our runs (3 seeds each) and the paper's", fontsize=10)
+    seeds = sorted({row["ours"]["seeds"] for row in rows})
+    fig.suptitle(f"{result['title']}: our runs ({'/'.join(map(str, seeds))} seeds each) "
+                 "and the paper's", fontsize=10)
     common.save_figure(fig, path)

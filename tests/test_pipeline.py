@@ -707,7 +707,8 @@ def test_repeat_evaluation_gives_back_the_recorded_step_0_returns(finished_run, 
     # machine the step-0 evaluation then repeats to the bit, as recorded and between calls.
     import sys
 
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parent.parent
+                                    / "experiments"))
     import repeat_evaluation
 
     def run(tag, *extra):
@@ -719,22 +720,35 @@ def test_repeat_evaluation_gives_back_the_recorded_step_0_returns(finished_run, 
 
     first = run("first")
     recorded = json.loads((finished_run / "transfer" / loop.START_RETURNS).read_text())
-    assert len(first["repeats"]) == 2
+    assert len(first["repeats"]) == first["repeats_requested"] == 2
     for repeat in first["repeats"]:
         assert repeat["against_first_repeat"]["envs_identical"] == \
             repeat["against_first_repeat"]["envs"] > 0
         for metric in repeat_evaluation.COMPARED:
             assert repeat[metric] == recorded[metric]
-            assert repeat["against_record"][metric]["agents_equal"] == 12
+            assert repeat["against_record"][metric]["agents_equal"] == len(recorded[metric])
     second = run("second", "--against", str(tmp_path / "repeat_evaluation_first.json"))
     assert second["against"]["envs_identical"] == second["against"]["envs"]
     assert "environments identical" in capsys.readouterr().out
+    # A nudge leaves the first repeat alone and changes the second's policies.
+    nudged = run("nudged", "--nudge", "2e-7")
+    assert [r["scale"] for r in nudged["repeats"]] == [1.0, float(np.float32(1 + 2e-7))]
+    assert nudged["repeats"][0]["eval_return_deterministic"] == \
+        recorded["eval_return_deterministic"]
+    # Another run's JSON, and nudges that do nothing or too much, are refused first.
+    other = {**first, "recorded_start_returns": {**recorded, "eval_return_deterministic": []}}
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    for extra, message in ((("--against", str(tmp_path / "other.json")), "another run's"),
+                           (("--nudge", "1e-8"), "--nudge 1e-08"),
+                           (("--nudge=-2e-7",), "--nudge -2e-07")):
+        with pytest.raises(SystemExit, match=message):
+            run("refused", *extra)
+    assert not (tmp_path / "repeat_evaluation_refused.json").exists()
 
 
-def test_repeat_evaluation_counts_differing_bits_and_refuses_another_shape():
-    import sys
-
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+def test_repeat_evaluation_counts_differing_bits_and_refuses_another_shape(monkeypatch):
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parent.parent
+                                    / "experiments"))
     import repeat_evaluation
 
     first = np.array([[1.0, -0.0, 3.0], [np.nan, 5.0, 6.0]], np.float32)
@@ -749,6 +763,8 @@ def test_repeat_evaluation_counts_differing_bits_and_refuses_another_shape():
     assert repeat_evaluation.against_first(first, first)["agents_identical"] == 2
     with pytest.raises(ValueError, match="not the same evaluation"):
         repeat_evaluation.against_first(first, repeat[:1])
+    with pytest.raises(ValueError, match="not the same evaluation"):
+        repeat_evaluation.against_first(first, repeat.astype(np.float64))
     policies = {"params": np.float32([1.0, -3.0]), "steps": np.int32([7])}
     assert repeat_evaluation.nudged(policies, 1.0) is policies
     nudged = repeat_evaluation.nudged(policies, 1.0 + 2e-7)
@@ -764,6 +780,11 @@ def test_repeat_evaluation_counts_differing_bits_and_refuses_another_shape():
     assert compared["eval_return_deterministic"] == {
         "agents_equal": 1, "agents": 2, "max_relative_difference": 0.25}
     assert compared["eval_return_stochastic"]["agents_equal"] == 2
+    both_nan = repeat_evaluation.against_record(
+        {**now, "eval_return_deterministic": np.float32([np.nan, 9.0])},
+        {**record, "eval_return_deterministic": [float("nan"), 2.0]})
+    assert both_nan["eval_return_deterministic"] == {"agents_equal": 1, "agents": 2,
+                                                     "max_relative_difference": 3.5}
     with pytest.raises(ValueError, match="not the run's transfer stage"):
         repeat_evaluation.against_record({**now, "eval_return_stochastic": np.float32([3.0])},
                                          record)

@@ -134,6 +134,14 @@ def test_the_study_figure_draws_the_measured_runs_labelled_by_what_they_vary(tmp
         studies.table("table6", tmp_path)
         heights.append(matplotlib.image.imread(tmp_path / "study_table6.png").shape[0])
     assert "as a figure: `study_table6.png`" in (tmp_path / "study_table6.md").read_text()
+    one_measured = studies.table("table6", tmp_path)
+    one_measured["rows"][2]["ours"] = None  # as before table6_eta_5e-5 was collected
+    assert study_figure.measured_rows(one_measured)[1] == ["tcrl.eta=1e-5"]
+    # Nothing collected any more: the figure goes with the rows.
+    for name in ("table6_eta_1e-5", "table6_eta_5e-5"):
+        shutil.rmtree(tmp_path / name)
+    assert "figure" not in studies.table("table6", tmp_path)
+    assert not (tmp_path / "study_table6.png").exists()
     assert heights[1] > heights[0]  # one line per measured run, the unmeasured left out
 
 
