@@ -12,10 +12,10 @@ first repeat's, bit for bit, and each agent's mean with what the run recorded
 `--against`, every environment's return with another process's first repeat (this
 script's JSON of the same run: another process, or another XLA setting, on the same
 machine; NaN's payload does not survive JSON, so a NaN there compares as the one NaN
-Python writes). Repeats that
-differ within one process point at the device's order of floating-point sums (e.g. GPU
-atomics); repeats that agree with each other but not with the record point at the
-process (its compiled program, its autotuning) or at another device. Run it once more
+Python writes). Repeats that differ within one process point at the device's order of
+floating-point sums (e.g. GPU atomics); repeats that agree with each other but not with
+the record point at the process (its compiled program, its autotuning) or at another
+device. Run it once more
 with `XLA_FLAGS=--xla_gpu_deterministic_ops=true` to see what XLA's deterministic mode
 changes. `--nudge R` measures how far a rounding-sized change carries instead: repeat i
 evaluates every float parameter of the policies times 1 + i·R (R = 2e-7: 1 + R is two
@@ -48,6 +48,15 @@ from tcrl_jax import config as config_lib  # noqa: E402
 COMPARED = ("eval_return_deterministic", "eval_return_stochastic")
 
 
+def _gaps(now: np.ndarray, then: np.ndarray, equal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|now - then| and the same over max(|then|, 1), in float64: zero where `equal`
+    (NaN against NaN too), infinite for a NaN against a number."""
+    difference = np.abs(now.astype(np.float64) - then.astype(np.float64))
+    difference = np.where(equal, 0.0, np.where(np.isnan(difference), np.inf, difference))
+    scale = np.maximum(np.nan_to_num(np.abs(then.astype(np.float64)), nan=1.0), 1.0)
+    return difference, difference / scale
+
+
 def against_first(first: np.ndarray, repeat: np.ndarray) -> dict:
     """How `repeat`'s per-environment returns (agents x envs) differ from `first`'s:
     environments bit-identical, agents whose every environment is, the largest
@@ -58,14 +67,11 @@ def against_first(first: np.ndarray, repeat: np.ndarray) -> dict:
                          f"{first.shape} ({first.dtype}): not the same evaluation")
     bits = np.dtype(f"u{first.itemsize}")
     same = first.view(bits) == repeat.view(bits)  # bit for bit: NaN and -0.0 included
-    difference = np.abs(repeat.astype(np.float64) - first.astype(np.float64))
-    # Identical bits differ by nothing (NaN too); a NaN against a number, without bound.
-    difference = np.where(same, 0.0, np.where(np.isnan(difference), np.inf, difference))
-    scale = np.maximum(np.nan_to_num(np.abs(first.astype(np.float64)), nan=1.0), 1.0)
+    difference, relative = _gaps(repeat, first, same)
     return {"envs_identical": int(same.sum()), "envs": int(same.size),
             "agents_identical": int(same.all(axis=-1).sum()),
             "max_abs_difference": float(difference.max()),
-            "max_relative_difference": float((difference / scale).max())}
+            "max_relative_difference": float(relative.max())}
 
 
 def against_record(found: dict, recorded: dict) -> dict:
@@ -80,10 +86,8 @@ def against_record(found: dict, recorded: dict) -> dict:
             raise ValueError(f"{metric}: {now.shape[0]} agents here, {then.shape[0]} "
                              "recorded: not the run's transfer stage")
         equal = (now == then) | (np.isnan(now) & np.isnan(then))
-        gap = np.abs(now - then) / np.maximum(np.nan_to_num(np.abs(then), nan=1.0), 1.0)
-        gap = np.where(equal, 0.0, np.where(np.isnan(gap), np.inf, gap))
         result[metric] = {"agents_equal": int(equal.sum()), "agents": int(now.size),
-                          "max_relative_difference": float(gap.max())}
+                          "max_relative_difference": float(_gaps(now, then, equal)[1].max())}
     return result
 
 
@@ -119,8 +123,9 @@ def main() -> None:
     parser.add_argument("--run", required=True, help="a run under experiments/runs/, or a "
                         "run folder, whose transfer stage has recorded its step-0 returns")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--study", default="", help="with --unpack-dir: the study whose "
-                        "carried runs to restore first")
+    parser.add_argument("--study", default="", choices=["", *sorted(studies.STUDIES)],
+                        help="with --unpack-dir: the study whose carried runs to restore "
+                        "first")
     parser.add_argument("--unpack-dir", default="")
     parser.add_argument("--against", default="", metavar="JSON", help="another process's "
                         "repeat_evaluation_<tag>.json of the same run, to compare with")
@@ -140,8 +145,6 @@ def main() -> None:
         raise SystemExit("--study and --unpack-dir go together (restore a study's carried "
                          f"runs); got --study {args.study!r}, --unpack-dir {args.unpack_dir!r}")
     if args.study:
-        if args.study not in studies.STUDIES:
-            raise SystemExit(f"--study {args.study!r}: allowed: {sorted(studies.STUDIES)}")
         studies.unpack_carried(studies.STUDIES[args.study], pathlib.Path(args.unpack_dir))
     given = pathlib.Path(args.run)
     run_dir = given if (given / config_lib.RUN_CONFIG).exists() else \

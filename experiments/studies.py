@@ -830,12 +830,11 @@ def table(study_name: str, results: pathlib.Path) -> dict:
     figure = results / f"study_{study_name}.png"
     if measured:
         out["figure"] = figure.name
-    write_json(results / f"study_{study_name}.json", out)
-    (results / f"study_{study_name}.md").write_text(markdown(out) + "\n")
-    if measured:
         study_figure.plot(out, figure)
     else:
         figure.unlink(missing_ok=True)  # a figure of rows no longer collected
+    write_json(results / f"study_{study_name}.json", out)
+    (results / f"study_{study_name}.md").write_text(markdown(out) + "\n")
     return out
 
 
