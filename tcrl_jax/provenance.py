@@ -72,6 +72,9 @@ def provenance() -> dict:
         "num_devices": jax.device_count(),
         # What float32 matrix products computed in (TF32 on recent NVIDIA GPUs by default).
         "matmul_precision": jax.config.jax_default_matmul_precision or "default",
+        # XLA's settings, e.g. --xla_gpu_deterministic_ops=true: without it one GPU program
+        # need not repeat its results to the bit (RESULTS.md, "one evaluation repeated").
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "host": platform.node(),
         "python": platform.python_version(),
         "versions": versions,

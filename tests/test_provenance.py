@@ -76,3 +76,10 @@ def test_the_version_is_the_source_trees_else_the_installed_ones(tmp_path, monke
     # This checkout, installed as the README says (editable): the tree's and the
     # metadata's versions agree.
     assert provenance.library_version() == importlib.metadata.version("tcrl-jax")
+
+
+def test_the_xla_flags_a_result_ran_with_are_recorded(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=true")
+    assert provenance.provenance()["xla_flags"] == "--xla_gpu_deterministic_ops=true"
+    monkeypatch.delenv("XLA_FLAGS")
+    assert provenance.provenance()["xla_flags"] == ""
