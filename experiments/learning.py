@@ -401,9 +401,11 @@ def main() -> None:
         config = config_lib.parse_overrides([f"env={args.env}", *overrides])
         settings = brax_settings(config.ppo, config.env.num_source_envs,
                                  args.brax_reward_scaling)
+        # brax's PPO in this process computes as our run's process does (deterministic
+        # GPU kernels only where XLA_FLAGS asked for them before this process started).
+        train.set_deterministic_ops(config.deterministic_ops)
     except (config_lib.ConfigError, ValueError) as error:
         raise SystemExit(f"error: {error}")
-    # brax's PPO in this process computes as our run's process does.
     train.set_matmul_precision(config.matmul_precision)
     if env_steps != args.env_steps:
         print(f"# --env-steps {args.env_steps:,} rounded up to {env_steps:,}: {args.evals} "

@@ -275,6 +275,14 @@ class Config:
     # float32 there too (MuJoCo Playground's advice, for results that agree across GPUs);
     # high: bfloat16 x3. A CPU computes float32 whichever is chosen.
     matmul_precision: str = "default"
+    # true: XLA's deterministic GPU kernels (XLA_FLAGS=--xla_gpu_deterministic_ops=true),
+    # so that a GPU program gives the same bits every time it runs: XLA's default kernels
+    # may sum in any order, and one H200 repeating one evaluation gave 210-223 of 360
+    # episode returns bit-identical (RESULTS.md, "one evaluation repeated"). Saved with
+    # the run like matmul_precision, and set from there on resume=, before jax's backend
+    # starts (XLA reads its flags then). false: XLA_FLAGS as the environment sets it. A
+    # CPU's programs repeat themselves either way.
+    deterministic_ops: bool = False
     # Where jax keeps the compiled programs between processes (its persistent compilation
     # cache), so that a resumed or repeated run reads them back instead of compiling (an
     # MJX program takes 10-50 s on 2 CPU cores; the smoke pipeline on hopper, 503 s cold,
@@ -705,16 +713,34 @@ def _set(config: Config, key: str, text: str) -> None:
 
 
 def launch_settings(args: Sequence[str]) -> Config:
-    """A default Config with the launch settings among `args` (`distributed.*`,
-    `compile_cache`), validated, without touching the rest (which `parse_overrides` then
-    checks): they act before anything is built or compiled."""
+    """A default Config with the settings among `args` that act before anything is built
+    or compiled (the launch settings, `distributed.*` and `compile_cache`, and
+    `deterministic_ops`, which on resume=DIR comes from DIR's saved configuration),
+    validated, without touching the rest (which `parse_overrides` then checks)."""
     holder = Config()
-    for arg in args:
-        key, sep, value = arg.partition("=")
-        if sep and is_launch_key(key.strip()):
-            _set(holder, key.strip(), value.strip())
+    pairs = [(key.strip(), value.strip())
+             for key, sep, value in (arg.partition("=") for arg in args) if sep]
+    for key, value in pairs:
+        if is_launch_key(key) or key == "deterministic_ops":
+            _set(holder, key, value)
+    resumes = [value for key, value in pairs if key == "resume"]
+    if resumes:
+        holder.deterministic_ops = _saved_deterministic_ops(resumes[-1])
     holder.distributed.validate()
     return holder
+
+
+def _saved_deterministic_ops(run_dir: str) -> bool:
+    """`deterministic_ops` as `run_dir`'s config.json saved it (false in folders saved
+    before the key, and where the file cannot be read: `load_run_config` then says why)."""
+    import json
+    import pathlib
+
+    try:
+        saved = json.loads((pathlib.Path(run_dir) / RUN_CONFIG).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(saved, dict) and saved.get("deterministic_ops") is True
 
 
 def parse_overrides(args: Sequence[str]) -> Config:

@@ -83,6 +83,29 @@ def set_matmul_precision(precision: str) -> None:
         jax.config.update("jax_default_matmul_precision", precision)
 
 
+DETERMINISTIC_OPS_FLAG = "--xla_gpu_deterministic_ops"
+
+
+def set_deterministic_ops(on: bool) -> None:
+    """With `on` (`Config.deterministic_ops`), add --xla_gpu_deterministic_ops=true to
+    XLA_FLAGS, which XLA reads when jax's backend starts: a ConfigError where this
+    process has started it without the flag. Off leaves XLA_FLAGS as it is."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    wanted = f"{DETERMINISTIC_OPS_FLAG}=true"
+    if not on or wanted in flags:
+        return
+    # jax has no public way to ask this; the private one costs nothing to call.
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise config_lib.ConfigError(
+            f"deterministic_ops=true: jax's backend has started in this process without "
+            f"{wanted}, which XLA reads only when it starts; run it as its own process "
+            f"(python -m tcrl_jax.train ...), or set XLA_FLAGS={wanted} before Python starts")
+    kept = [flag for flag in flags if flag.partition("=")[0] != DETERMINISTIC_OPS_FLAG]
+    os.environ["XLA_FLAGS"] = " ".join([*kept, wanted])
+
+
 def set_compile_cache(folder: str) -> None:
     """Keep the programs compiled from here on in `folder` (`Config.compile_cache`) and
     read them back from there; "" leaves jax's setting as it is, and so does the default
@@ -113,10 +136,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(usage())
         return 0
     try:
-        # Joining a multi-process job and naming the compile cache come first:
-        # validating the rest loads the robots' models, which starts jax's backend
-        # (after which it cannot be joined) and compiles (after which jax keeps its cache).
+        # XLA's flags, joining a multi-process job and naming the compile cache come
+        # first: validating the rest loads the robots' models, which starts jax's backend
+        # (after which XLA's flags are fixed and a job cannot be joined) and compiles
+        # (after which jax keeps its cache).
         launch = config_lib.launch_settings(argv)
+        set_deterministic_ops(launch.deterministic_ops)
         sharding.initialize(**dataclasses.asdict(launch.distributed))
         set_compile_cache(launch.compile_cache)
         config = config_lib.parse_overrides(argv)

@@ -259,6 +259,55 @@ def test_the_compile_cache_is_set_before_the_first_program_compiles(tmp_path):
     assert any(cache.iterdir())
 
 
+def test_deterministic_ops_is_saved_with_the_run_and_read_back_before_a_resume_starts(
+        tmp_path):
+    config = config_lib.parse_overrides(["env=hopper", "deterministic_ops=true"])
+    saved = config_lib.to_dict(config)
+    assert saved["deterministic_ops"] is True  # how the run computes, like matmul_precision
+    assert config_lib.launch_settings(["env=hopper", "deterministic_ops=true"]).deterministic_ops
+    assert not config_lib.launch_settings(["env=hopper"]).deterministic_ops
+    (tmp_path / config_lib.RUN_CONFIG).write_text(json.dumps(saved))
+    # A resume takes it from the folder, before parse_overrides validates (and so starts
+    # jax's backend), and cannot change it.
+    assert config_lib.launch_settings([f"resume={tmp_path}"]).deterministic_ops
+    assert config_lib.parse_overrides([f"resume={tmp_path}"]).deterministic_ops
+    with pytest.raises(config_lib.ConfigError, match="got \\['deterministic_ops'\\]"):
+        config_lib.parse_overrides([f"resume={tmp_path}", "deterministic_ops=false"])
+    del saved["deterministic_ops"]  # a folder saved before the key
+    (tmp_path / config_lib.RUN_CONFIG).write_text(json.dumps(saved))
+    assert not config_lib.launch_settings([f"resume={tmp_path}"]).deterministic_ops
+    assert not config_lib.launch_settings([f"resume={tmp_path / 'missing'}"]).deterministic_ops
+
+
+def test_deterministic_ops_cannot_be_set_once_jax_s_backend_has_started(monkeypatch):
+    import jax
+
+    jax.numpy.zeros(1).block_until_ready()  # this test process's backend is running
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=false")
+    with pytest.raises(config_lib.ConfigError, match="backend has started in this process"):
+        train.set_deterministic_ops(True)
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_deterministic_ops=false"
+    train.set_deterministic_ops(False)  # leaves XLA_FLAGS as it is
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=true")
+    train.set_deterministic_ops(True)  # already there: nothing to do
+
+
+def test_deterministic_ops_reaches_xla_before_the_backend_starts():
+    # XLA aborts a process whose XLA_FLAGS it does not know, so the program run at the
+    # end shows the flag was read and accepted, here on a CPU.
+    code = ("import os, jax; from tcrl_jax import train; "
+            "assert train.main(['env=hopper', 'dry_run=true', 'deterministic_ops=true']) == 0; "
+            "print('flags:', os.environ['XLA_FLAGS']); "
+            "print('sum:', float(jax.numpy.ones(3).sum()))")
+    env = {**os.environ, "XLA_FLAGS": "--xla_gpu_deterministic_ops=false"}
+    result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "flags: --xla_gpu_deterministic_ops=true\n" in result.stdout
+    assert "deterministic_ops=True" in result.stdout  # the resolved configuration
+    assert "sum: 3.0" in result.stdout
+
+
 def test_algo_ppo_runs_the_source_stage_only_and_tcrl_every_stage():
     # What each stage writes is checked on a finished run in test_pipeline.
     from tcrl_jax import pipeline
