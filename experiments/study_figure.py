@@ -65,11 +65,15 @@ def plot(result: dict, path: pathlib.Path) -> None:
         if not np.isnan(paper).all():
             returns.barh(y + offset - height / 2, paper, height, color=color, alpha=0.35,
                          label=f"paper, {group}")
+    drawn = []
     for side, color, shift in (("ours", "black", height), ("paper", "gray", -height)):
         scratch = [value(r, side, "ppo_random") for r in rows]
+        drawn += scratch + [value(r, side, key) for r in rows for key, _ in GROUPS]
         if not np.isnan(scratch).all():
             returns.scatter(scratch, y + shift, marker="|", s=500, color=color, zorder=3,
                             label=f"{side}, PPO_Random")
+    # Room on the right for the legend, which would otherwise hide the bars' ends.
+    returns.set_xlim(0, 1.45 * np.nanmax(drawn, initial=1.0))
     returns.set_yticks(y, labels, fontsize=8)
     returns.set_xlabel("final return after the thief's fine-tune")
     returns.legend(fontsize=7, loc="lower right")
