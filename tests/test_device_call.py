@@ -9,29 +9,30 @@ import tarfile
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 WRITER = """import pathlib, sys
-out = pathlib.Path(sys.argv[1])
+out, name = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[0]).stem
 for index in range(int(sys.argv[2])):
-    (out / f"reading_{index}.json").write_text(str(index))
+    (out / f"{name}_{index}.json").write_text(str(index))
 for index in range(int(sys.argv[3])):
     (out / f"run_{index}.tgz").write_bytes(bytes([index]))
-(out / "deep" / "er").mkdir(parents=True)
-(out / "deep" / "er" / "note.txt").write_text("deep")
+(out / name / "deep").mkdir(parents=True)
+(out / name / "deep" / "note.txt").write_text("deep")
 print("# wrote them")
 """
 
 
-def call(tmp_path: pathlib.Path, readings: int, archives: int) -> tuple[str, pathlib.Path]:
-    out = tmp_path / "out"
-    out.mkdir(parents=True)
-    script = tmp_path / "writer.py"
+def call(out: pathlib.Path, name: str, readings: int, archives: int) -> str:
+    """device_call.sh --python running a script `name` that writes `readings` files, `archives`
+    runs' archives and one file two folders down into `out`; its stdout."""
+    out.mkdir(parents=True, exist_ok=True)
+    script = out.parent / f"{name}.py"
     script.write_text(WRITER)
     env = {**os.environ, "OUT": str(out), "TCRL_COMMIT": "test", "PYTHON": sys.executable,
-           "WHEELS": str(tmp_path / "no_wheels"), "PATH": "/usr/bin:/bin"}  # no nvidia-smi
+           "WHEELS": str(out.parent / "no_wheels"), "PATH": "/usr/bin:/bin"}  # no nvidia-smi
     result = subprocess.run(["bash", "experiments/device_call.sh", "--python", str(script),
                              str(out), str(readings), str(archives)], cwd=ROOT, env=env,
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    return result.stdout, out
+    return result.stdout
 
 
 def files_under(folder: pathlib.Path) -> list[str]:
@@ -40,24 +41,32 @@ def files_under(folder: pathlib.Path) -> list[str]:
 
 def test_more_files_than_the_tool_returns_travel_in_one_tar_beside_the_runs_archives(
         tmp_path):
-    stdout, out = call(tmp_path, readings=6, archives=2)
+    out = tmp_path / "out"
+    stdout = call(out, "first", readings=6, archives=2)
     # 6 readings, 2 archives, the deep note and the script's log: 10 files.
-    assert "held 10 files, more than the 8 the device tool returns: 8 of them" in stdout
-    assert files_under(out) == ["bundle.tar", "run_0.tgz", "run_1.tgz"]
-    with tarfile.open(out / "bundle.tar") as bundle:
+    assert "held 10 files, more than the 8 the device tool returns: 8 of them are in " \
+        "bundle_first.tar" in stdout
+    assert files_under(out) == ["bundle_first.tar", "run_0.tgz", "run_1.tgz"]
+    with tarfile.open(out / "bundle_first.tar") as bundle:
         names = sorted(name.removeprefix("./") for name in bundle.getnames()
                        if bundle.getmember(name).isfile())
-        assert names == ["deep/er/note.txt", *[f"reading_{i}.json" for i in range(6)],
-                         "writer.txt"]
-        assert bundle.extractfile("./reading_5.json").read() == b"5"
-        assert b"# wrote them" in bundle.extractfile("./writer.txt").read()
+        assert names == sorted([*[f"first_{i}.json" for i in range(6)], "first.txt",
+                                "first/deep/note.txt"])
+        assert bundle.extractfile("./first_5.json").read() == b"5"
+        assert b"# wrote them" in bundle.extractfile("./first.txt").read()
+    # A second call into the same $OUT leaves the first one's bundle as it was.
+    first_bundle = (out / "bundle_first.tar").read_bytes()
+    call(out, "second", readings=6, archives=0)
+    assert files_under(out) == ["bundle_first.tar", "bundle_second.tar", "run_0.tgz",
+                                "run_1.tgz"]
+    assert (out / "bundle_first.tar").read_bytes() == first_bundle
 
 
 def test_a_call_within_the_limit_is_left_as_it_is_and_too_many_archives_are_named(
         tmp_path):
-    stdout, out = call(tmp_path, readings=2, archives=1)
-    assert "bundle.tar" not in stdout
-    assert files_under(out) == ["deep/er/note.txt", "reading_0.json", "reading_1.json",
-                                "run_0.tgz", "writer.txt"]
-    stdout, out = call(tmp_path / "second", readings=0, archives=8)
+    stdout = call(tmp_path / "small", "small", readings=2, archives=1)
+    assert "bundle" not in stdout
+    assert files_under(tmp_path / "small") == ["run_0.tgz", "small.txt", "small/deep/note.txt",
+                                               "small_0.json", "small_1.json"]
+    stdout = call(tmp_path / "many", "many", readings=0, archives=8)
     assert "8 of them runs' archives: more than the 8 the device tool returns" in stdout
