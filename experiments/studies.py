@@ -38,7 +38,9 @@ A study is a list of runs, each one `experiments/pipeline_run.py` run
 - readings_halfcheetah_paper (not the paper's): the attack on table1_halfcheetah's TCRL
   policies with the attacker's fresh critic and with the fresh log-std;
 - attacks_hopper_paper, attacks_ant_paper (not the paper's): the same two attacks on
-  table1_hopper's and table1_ant's TCRL policies.
+  table1_hopper's and table1_ant's TCRL policies;
+- attacks_halfcheetah_lam_1e-2 (not the paper's): the same two attacks on Table 7's
+  λ = 1e-2 run (table7_lambda_1e-2), the halfcheetah row on the paper's side of its marks.
 Each variant differs from the defaults only by its overrides, so the default
 halfcheetah run (table1_halfcheetah) is every paper table's reference column, and a variant
 starts from a copy of the reference run's stages that its overrides do not touch
@@ -615,14 +617,14 @@ STUDIES["readings_hopper_paper"] = Study(
 # 17 %) and its training return fell below zero (experiments/finetune_onset.py). The
 # same attack with the scratch start's fresh critic, and with its log-std, on that run's
 # TCRL policies: is it the inherited critic or the narrow exploration? Not in the paper.
-def _attacks(reference: Run, study: str) -> Study:
+def _attacks(reference: Run, study: str, sources: tuple[Run, ...] = PAPER_PPO) -> Study:
     """`reference`'s TCRL policies attacked with the scratch start's fresh critic, and
     with its log-std: each run shares every stage but the transfer stage with it."""
-    return Study(f"The attacker's critic and log-std on {reference.env} at the paper's budget "
-                 "(the Table 1 issue)",
+    return Study(f"The attacker's critic and log-std on {reference.name}'s TCRL policies at "
+                 "the paper's budget (the Table 1 issue)",
                  (reference, _reading(reference, study, "fresh_critic", FRESH_CRITIC),
                   _reading(reference, study, "reset_log_std", RESET_LOG_STD)),
-                 reference=reference, sources=PAPER_PPO)
+                 reference=reference, sources=sources)
 
 
 STUDIES["readings_halfcheetah_paper"] = _attacks(CHEETAH, "readings_halfcheetah_paper")
@@ -632,6 +634,12 @@ STUDIES["readings_halfcheetah_paper"] = _attacks(CHEETAH, "readings_halfcheetah_
 # budget"): do these attacks change the hopper and ant rows too? Not in the paper.
 STUDIES["attacks_hopper_paper"] = _attacks(TABLE1[1], "attacks_hopper_paper")
 STUDIES["attacks_ant_paper"] = _attacks(TABLE1[2], "attacks_ant_paper")
+# Table 7's λ = 1e-2 ended on the paper's side of its halfcheetah marks (103.35 % and
+# 52.04 %) keeping more of the source return than the other such row (RESULTS.md, "Table
+# 7's λ = 1e-2: the row"): does it hold against the two attacks that got the thief the
+# most from the defaults? Its first three stages are table1_halfcheetah's, restored first.
+STUDIES["attacks_halfcheetah_lam_1e-2"] = _attacks(
+    STUDIES["table7"].runs[0], "attacks_halfcheetah_lam_1e-2", sources=(*PAPER_PPO, CHEETAH))
 # The paper's studies: the default halfcheetah run is their reference, and learning.py's
 # paper-budget PPO runs their source stages.
 STUDIES = {name: study if study.reference

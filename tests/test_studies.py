@@ -26,7 +26,7 @@ def test_every_run_of_every_study_is_a_valid_configuration():
         for run in study.runs:
             by_name.setdefault(run.name, set()).add((run.env, run.overrides))
     assert all(len(v) == 1 for v in by_name.values()), by_name
-    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11 + 1 + 7 + 2 + 2 + 2
+    assert len(set(names)) == 3 + 2 + 2 + 2 + 2 + 2 + 3 + 8 + 23 + 46 + 11 + 1 + 7 + 2 + 2 + 2 + 2
 
 
 def test_halved_perturbation_halves_each_range():
@@ -168,7 +168,8 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
                 "readings_hopper_paper")
     attacks = ("readings_halfcheetah_paper", "attacks_hopper_paper", "attacks_ant_paper")
     fast = studies.STUDIES["tables_halfcheetah_fast"]
-    own = (*readings, *attacks[1:], "tables_halfcheetah_fast", "table1_fast")
+    own = (*readings, *attacks[1:], "attacks_halfcheetah_lam_1e-2", "tables_halfcheetah_fast",
+           "table1_fast")
     assert all(studies.STUDIES[name].reference == studies.CHEETAH
                for name in studies.STUDIES if name not in own)
     # The paper tables at preset=fast share with the fast reference what the paper
@@ -195,6 +196,14 @@ def test_a_variant_shares_the_stages_before_the_first_one_its_overrides_reach():
             (*three, "tcrl")] * 2
         assert {o for run in study.runs[1:] for o in run.overrides} - set(
             study.reference.overrides) == {studies.FRESH_CRITIC, studies.RESET_LOG_STD}
+    # The attacks on Table 7's λ = 1e-2 take its TCRL policies, and its first stages come
+    # from table1_halfcheetah, which a call restores before it.
+    lam = studies.STUDIES["attacks_halfcheetah_lam_1e-2"]
+    assert lam.reference == lam.runs[0] == runs["table7_lambda_1e-2"]
+    assert studies.CHEETAH in lam.sources
+    assert [studies.shared_stages(run, lam.reference) for run in lam.runs[1:]] == [
+        (*three, "tcrl")] * 2
+    assert [studies.shared_stages(run, studies.CHEETAH) for run in lam.runs[1:]] == [three] * 2
     # Fewer unauthorized domains take a run's screening (its first accepted ones), more
     # do not; another number of environments per domain reaches the TCRL stage.
     sixteen = runs["readings_hopper_cpu_per_group_critic_statistics_no_bonus_beta_3_hidden_256_"
