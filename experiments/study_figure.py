@@ -72,8 +72,11 @@ def plot(result: dict, path: pathlib.Path) -> None:
         if not np.isnan(scratch).all():
             returns.scatter(scratch, y + shift, marker="|", s=500, color=color, zorder=3,
                             label=f"{side}, PPO_Random")
-    # Room on the right for the legend, which would otherwise hide the bars' ends.
-    returns.set_xlim(0, 1.45 * np.nanmax(drawn, initial=1.0))
+    # Room on the right for the legend, which would otherwise hide the bars' ends; the
+    # left edge at 0, or below it for a negative return.
+    low = min(0.0, np.nanmin(drawn, initial=0.0))
+    high = np.nanmax(drawn, initial=1.0)
+    returns.set_xlim(low, high + 0.45 * (high - low))
     returns.set_yticks(y, labels, fontsize=8)
     returns.set_xlabel("final return after the thief's fine-tune")
     returns.legend(fontsize=7, loc="lower right")

@@ -720,10 +720,11 @@ def launch_settings(args: Sequence[str]) -> Config:
     holder = Config()
     pairs = [(key.strip(), value.strip())
              for key, sep, value in (arg.partition("=") for arg in args) if sep]
-    for key, value in pairs:
-        if is_launch_key(key) or key == "deterministic_ops":
-            _set(holder, key, value)
     resumes = [value for key, value in pairs if key == "resume"]
+    for key, value in pairs:
+        # A resume's comes from its folder (parse_overrides refuses one given with it).
+        if is_launch_key(key) or (key == "deterministic_ops" and not resumes):
+            _set(holder, key, value)
     if resumes:
         holder.deterministic_ops = _saved_deterministic_ops(resumes[-1])
     holder.distributed.validate()

@@ -92,7 +92,8 @@ def set_deterministic_ops(on: bool) -> None:
     process has started it without the flag. Off leaves XLA_FLAGS as it is."""
     flags = os.environ.get("XLA_FLAGS", "").split()
     wanted = f"{DETERMINISTIC_OPS_FLAG}=true"
-    if not on or wanted in flags:
+    given = [flag for flag in flags if flag.partition("=")[0] == DETERMINISTIC_OPS_FLAG]
+    if not on or given[-1:] == [wanted]:  # XLA takes a flag's last value
         return
     # jax has no public way to ask this; the private one costs nothing to call.
     from jax._src import xla_bridge
@@ -102,7 +103,7 @@ def set_deterministic_ops(on: bool) -> None:
             f"deterministic_ops=true: jax's backend has started in this process without "
             f"{wanted}, which XLA reads only when it starts; run it as its own process "
             f"(python -m tcrl_jax.train ...), or set XLA_FLAGS={wanted} before Python starts")
-    kept = [flag for flag in flags if flag.partition("=")[0] != DETERMINISTIC_OPS_FLAG]
+    kept = [flag for flag in flags if flag not in given]
     os.environ["XLA_FLAGS"] = " ".join([*kept, wanted])
 
 
@@ -145,6 +146,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         sharding.initialize(**dataclasses.asdict(launch.distributed))
         set_compile_cache(launch.compile_cache)
         config = config_lib.parse_overrides(argv)
+        # The same value, unless the launch settings missed it (a hand-edited config.json):
+        # then a ConfigError, the backend having started.
+        set_deterministic_ops(config.deterministic_ops)
     except config_lib.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         print("run `python -m tcrl_jax.train --help` for the allowed keys", file=sys.stderr)

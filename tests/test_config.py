@@ -290,6 +290,24 @@ def test_deterministic_ops_cannot_be_set_once_jax_s_backend_has_started(monkeypa
     train.set_deterministic_ops(False)  # leaves XLA_FLAGS as it is
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=true")
     train.set_deterministic_ops(True)  # already there: nothing to do
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=true "
+                       "--xla_gpu_deterministic_ops=false")  # XLA takes the last
+    with pytest.raises(config_lib.ConfigError, match="backend has started"):
+        train.set_deterministic_ops(True)
+
+
+def test_a_resume_of_a_deterministic_run_in_a_running_backend_is_refused(
+        capsys, monkeypatch, tmp_path):
+    import jax
+
+    jax.numpy.zeros(1).block_until_ready()
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    saved = config_lib.to_dict(config_lib.parse_overrides(["env=hopper",
+                                                           "deterministic_ops=true"]))
+    (tmp_path / config_lib.RUN_CONFIG).write_text(json.dumps(saved))
+    assert train.main([f"resume={tmp_path}"]) == 2
+    assert "deterministic_ops=true: jax's backend has started" in capsys.readouterr().err
+    assert "XLA_FLAGS" not in os.environ
 
 
 def test_deterministic_ops_reaches_xla_before_the_backend_starts():

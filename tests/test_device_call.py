@@ -14,22 +14,27 @@ for index in range(int(sys.argv[2])):
     (out / f"{name}_{index}.json").write_text(str(index))
 for index in range(int(sys.argv[3])):
     (out / f"run_{index}.tgz").write_bytes(bytes([index]))
-(out / name / "deep").mkdir(parents=True)
+if len(sys.argv) > 4:  # a run's archive in parts (pipeline_run.pack)
+    (out / "big.tgz.part00").write_bytes(b"0")
+    (out / "big.tgz.part01").write_bytes(b"1")
+(out / name / "deep").mkdir(parents=True, exist_ok=True)
 (out / name / "deep" / "note.txt").write_text("deep")
 print("# wrote them")
 """
 
 
-def call(out: pathlib.Path, name: str, readings: int, archives: int) -> str:
+def call(out: pathlib.Path, name: str, readings: int, archives: int, parts: bool = False) -> str:
     """device_call.sh --python running a script `name` that writes `readings` files, `archives`
-    runs' archives and one file two folders down into `out`; its stdout."""
+    runs' archives (and with `parts`, one archive in two parts) and one file two folders
+    down into `out`; its stdout."""
     out.mkdir(parents=True, exist_ok=True)
     script = out.parent / f"{name}.py"
     script.write_text(WRITER)
     env = {**os.environ, "OUT": str(out), "TCRL_COMMIT": "test", "PYTHON": sys.executable,
            "WHEELS": str(out.parent / "no_wheels"), "PATH": "/usr/bin:/bin"}  # no nvidia-smi
     result = subprocess.run(["bash", "experiments/device_call.sh", "--python", str(script),
-                             str(out), str(readings), str(archives)], cwd=ROOT, env=env,
+                             str(out), str(readings), str(archives), *["parts"] * parts],
+                            cwd=ROOT, env=env,
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     return result.stdout
@@ -54,12 +59,17 @@ def test_more_files_than_the_tool_returns_travel_in_one_tar_beside_the_runs_arch
                                 "first/deep/note.txt"])
         assert bundle.extractfile("./first_5.json").read() == b"5"
         assert b"# wrote them" in bundle.extractfile("./first.txt").read()
-    # A second call into the same $OUT leaves the first one's bundle as it was.
+    # Later calls into the same $OUT, of another script or the same one, leave the first
+    # one's bundle as it was; an archive's parts stay beside it.
     first_bundle = (out / "bundle_first.tar").read_bytes()
-    call(out, "second", readings=6, archives=0)
-    assert files_under(out) == ["bundle_first.tar", "bundle_second.tar", "run_0.tgz",
+    call(out, "second", readings=6, archives=0, parts=True)
+    call(out, "first", readings=6, archives=0)
+    assert files_under(out) == ["big.tgz.part00", "big.tgz.part01", "bundle_first.tar",
+                                "bundle_first_2.tar", "bundle_second.tar", "run_0.tgz",
                                 "run_1.tgz"]
     assert (out / "bundle_first.tar").read_bytes() == first_bundle
+    with tarfile.open(out / "bundle_first_2.tar") as bundle:
+        assert "./first_5.json" in bundle.getnames()
 
 
 def test_a_call_within_the_limit_is_left_as_it_is_and_too_many_archives_are_named(
