@@ -56,19 +56,21 @@ def plot(result: dict, path: pathlib.Path) -> None:
         found = (row[side] or {}).get(key)
         return np.nan if found is None else found
 
+    drawn = []  # every value on the returns axis, for its limits
     for index, (key, group) in enumerate(GROUPS):
         color = ("tab:green", "tab:red")[index]
         offset = (0.5 - index) * 2 * height
-        returns.barh(y + offset + height / 2, [value(r, "ours", key) for r in rows], height,
-                     color=color, label=f"ours, {group}")
+        ours = [value(r, "ours", key) for r in rows]
+        returns.barh(y + offset + height / 2, ours, height, color=color,
+                     label=f"ours, {group}")
         paper = [value(r, "paper", key) for r in rows]
+        drawn += ours + paper
         if not np.isnan(paper).all():
             returns.barh(y + offset - height / 2, paper, height, color=color, alpha=0.35,
                          label=f"paper, {group}")
-    drawn = []
     for side, color, shift in (("ours", "black", height), ("paper", "gray", -height)):
         scratch = [value(r, side, "ppo_random") for r in rows]
-        drawn += scratch + [value(r, side, key) for r in rows for key, _ in GROUPS]
+        drawn += scratch
         if not np.isnan(scratch).all():
             returns.scatter(scratch, y + shift, marker="|", s=500, color=color, zorder=3,
                             label=f"{side}, PPO_Random")
