@@ -22,7 +22,7 @@
 #
 # runs an experiments script instead (e.g. replicate_tcrl.py with --unpack-dir
 # experiments/carry --out $OUT), with the same wheels and cache; its log goes to
-# $OUT/<script's name>.txt.
+# $OUT/<script's name>.txt (<name>_2.txt, _3, ... where an earlier call's log is there).
 set -euo pipefail
 usage="usage: device_call.sh <study> [<run> ...] | --python <script> [<arg> ...]"
 study=${1:?$usage}
@@ -33,7 +33,13 @@ if [[ $study == --python ]]; then
   shift
 fi
 : "${OUT:?OUT names the folder whose files come back (the device tool sets it)}"
-log=$OUT/$(basename "${script:-$study}" .py).txt
+log_name=$(basename "${script:-$study}" .py)
+log=$OUT/$log_name.txt
+# A later call of the same script or study into the same $OUT keeps the earlier log.
+for ((index = 2; ; index++)); do
+  [[ -e $log || -e $OUT/bundle_$(basename "$log" .txt).tar ]] || break
+  log=$OUT/${log_name}_$index.txt
+done
 # The device's copy of the tree has no usable .git: provenance.json takes the commit from here.
 : "${TCRL_COMMIT:?TCRL_COMMIT names the commit the call runs (git rev-parse --short HEAD)}"
 export TCRL_COMMIT XLA_PYTHON_CLIENT_PREALLOCATE=false

@@ -70,6 +70,8 @@ def test_more_files_than_the_tool_returns_travel_in_one_tar_beside_the_runs_arch
     assert (out / "bundle_first.tar").read_bytes() == first_bundle
     with tarfile.open(out / "bundle_first_2.tar") as bundle:
         assert "./first_5.json" in bundle.getnames()
+        # The second call's log is its own: the first one's is in the first bundle.
+        assert b"# wrote them" in bundle.extractfile("./first_2.txt").read()
 
 
 def test_a_call_within_the_limit_is_left_as_it_is_and_too_many_archives_are_named(
@@ -78,5 +80,11 @@ def test_a_call_within_the_limit_is_left_as_it_is_and_too_many_archives_are_name
     assert "bundle" not in stdout
     assert files_under(tmp_path / "small") == ["run_0.tgz", "small.txt", "small/deep/note.txt",
                                                "small_0.json", "small_1.json"]
+    # The same script again: its log goes beside the first one's.
+    call(tmp_path / "small", "small", readings=0, archives=0)
+    assert files_under(tmp_path / "small") == ["run_0.tgz", "small.txt", "small/deep/note.txt",
+                                               "small_0.json", "small_1.json", "small_2.txt"]
+    assert (tmp_path / "small" / "small.txt").read_text() == \
+        (tmp_path / "small" / "small_2.txt").read_text()
     stdout = call(tmp_path / "many", "many", readings=0, archives=8)
     assert "8 of them runs' archives: more than the 8 the device tool returns" in stdout
