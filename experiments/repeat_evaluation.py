@@ -48,7 +48,7 @@ from tcrl_jax import config as config_lib  # noqa: E402
 COMPARED = ("eval_return_deterministic", "eval_return_stochastic")
 
 
-def _gaps(now: np.ndarray, then: np.ndarray, equal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def gaps(now: np.ndarray, then: np.ndarray, equal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """|now - then| and the same over max(|then|, 1), in float64: zero where `equal`
     (NaN against NaN too), infinite for a NaN against a number."""
     difference = np.abs(now.astype(np.float64) - then.astype(np.float64))
@@ -67,7 +67,7 @@ def against_first(first: np.ndarray, repeat: np.ndarray) -> dict:
                          f"{first.shape} ({first.dtype}): not the same evaluation")
     bits = np.dtype(f"u{first.itemsize}")
     same = first.view(bits) == repeat.view(bits)  # bit for bit: NaN and -0.0 included
-    difference, relative = _gaps(repeat, first, same)
+    difference, relative = gaps(repeat, first, same)
     return {"envs_identical": int(same.sum()), "envs": int(same.size),
             "agents_identical": int(same.all(axis=-1).sum()),
             "max_abs_difference": float(difference.max()),
@@ -87,7 +87,7 @@ def against_record(found: dict, recorded: dict) -> dict:
                              "recorded: not the run's transfer stage")
         equal = (now == then) | (np.isnan(now) & np.isnan(then))
         result[metric] = {"agents_equal": int(equal.sum()), "agents": int(now.size),
-                          "max_relative_difference": float(_gaps(now, then, equal)[1].max())}
+                          "max_relative_difference": float(gaps(now, then, equal)[1].max())}
     return result
 
 
