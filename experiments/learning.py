@@ -377,7 +377,8 @@ def main() -> None:
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="further overrides for both (e.g. env.num_source_envs=4096)")
     parser.add_argument("--out", default=str(common.RESULTS))
-    parser.add_argument("--tag", default=jax.default_backend())
+    # Asking jax for its backend here would start it before deterministic_ops is read.
+    parser.add_argument("--tag", default="", help="the results' name (default: jax's backend)")
     args = parser.parse_args()
     call_start = time.perf_counter()
     parts = args.parts.split(",")
@@ -392,6 +393,10 @@ def main() -> None:
                          f"{args.eval_reserve_s} (>= 0, below --budget-s={args.budget_s}): "
                          "check these")
     try:
+        # brax's PPO in this process computes as our run's process does (deterministic
+        # GPU kernels only with deterministic_ops=true, or where XLA_FLAGS asked for them).
+        # Set before parsing, which builds a model and so starts jax's backend.
+        train.set_deterministic_ops(config_lib.launch_settings(args.set).deterministic_ops)
         chosen = config_lib.parse_overrides([f"env={args.env}", "algo=ppo",
                                              f"preset={args.preset}", *args.set])
         env_steps, eval_every = equal_budget(args.env_steps, chosen.ppo.steps_per_collect,
@@ -401,12 +406,10 @@ def main() -> None:
         config = config_lib.parse_overrides([f"env={args.env}", *overrides])
         settings = brax_settings(config.ppo, config.env.num_source_envs,
                                  args.brax_reward_scaling)
-        # brax's PPO in this process computes as our run's process does (deterministic
-        # GPU kernels only where XLA_FLAGS asked for them before this process started).
-        train.set_deterministic_ops(config.deterministic_ops)
     except (config_lib.ConfigError, ValueError) as error:
         raise SystemExit(f"error: {error}")
     train.set_matmul_precision(config.matmul_precision)
+    args.tag = args.tag or jax.default_backend()
     if env_steps != args.env_steps:
         print(f"# --env-steps {args.env_steps:,} rounded up to {env_steps:,}: {args.evals} "
               f"evaluations {eval_every:,} steps apart, whole collects of "

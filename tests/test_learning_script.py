@@ -1,7 +1,9 @@
 """experiments/learning.py: brax's PPO is given our batch and update settings."""
 
 import json
+import os
 import pathlib
+import subprocess
 import sys
 import types
 
@@ -184,3 +186,25 @@ def test_our_run_gets_the_budget_less_the_evaluation_reserve_the_stop_notice_and
     learning.main()
     assert calls == [("unpack", "learning_hopper_t", carry / "learning_hopper_t.tgz"),
                      ("run", "learning_hopper_t", 380.0, str(out / "learning_hopper_t.tgz"), 90.0)]
+
+
+def test_deterministic_ops_is_set_before_jax_starts_in_a_fresh_process(tmp_path):
+    # A fresh process: this one's jax has started, which deterministic_ops=true refuses.
+    code = """import os, sys
+sys.path.insert(0, "experiments")
+import learning
+
+def reached(*args):
+    raise SystemExit("reached brax with XLA_FLAGS=" + os.environ.get("XLA_FLAGS", ""))
+
+learning.run_brax_seed = reached
+sys.argv = ["learning.py", "--parts", "brax", "--preset", "smoke", "--seeds", "1",
+            "--out", sys.argv[1], "--set", "deterministic_ops=true"]
+learning.main()
+"""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    result = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env,
+                            cwd=pathlib.Path(__file__).resolve().parent.parent,
+                            capture_output=True, text=True, timeout=300)
+    assert "reached brax with XLA_FLAGS=--xla_gpu_deterministic_ops=true" in result.stderr, \
+        result.stderr[-2000:]
