@@ -79,12 +79,11 @@ stop_smi() {
 }
 
 bundle_outputs() {
-  local max=${MAX_OUT_FILES:-8} all loose name bundle index=2
+  local max=${MAX_OUT_FILES:-8} all loose bundle
   mapfile -t all < <(cd "$OUT" && find . -type f | sort)
   ((${#all[@]} > max)) || return 0
-  name=bundle_$(basename "$log" .txt)
-  bundle=$name.tar
-  while [[ -e $OUT/$bundle ]]; do bundle=${name}_$index.tar; index=$((index + 1)); done
+  # Free: the log's name was chosen where neither it nor its bundle was there.
+  bundle=bundle_$(basename "$log" .txt).tar
   mapfile -t loose < <(printf '%s\n' "${all[@]}" \
     | grep -Ev '^\./[^/]*\.tgz(\.part[0-9][0-9])?$|^\./bundle_[^/]*\.tar$' || true)
   if ((${#all[@]} - ${#loose[@]} + 1 > max)); then

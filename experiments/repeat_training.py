@@ -45,7 +45,7 @@ NOT_COMPARED = ("env_steps", "seed", WALL_KEY)
 
 
 def train_once(env: str, overrides: list[str], run_root: pathlib.Path) -> dict:
-    """One training process; its stages' metrics (relative path -> rows) and seconds."""
+    """One training process; its stages' metrics (stage folder name -> rows) and seconds."""
     command = [sys.executable, "-m", "tcrl_jax.train", f"env={env}", *DEFAULTS, *overrides,
                f"run_root={run_root}", "compile_cache="]
     # compile_cache= alone would leave a cache named by JAX_COMPILATION_CACHE_DIR in use.
@@ -58,9 +58,8 @@ def train_once(env: str, overrides: list[str], run_root: pathlib.Path) -> dict:
     if result.returncode:
         raise SystemExit(f"{' '.join(command)} failed ({result.returncode}):\n"
                          f"{result.stderr[-3000:]}")
-    metrics = {}
-    for path in sorted(run_root.rglob("metrics.csv")):
-        metrics[str(path.parent.relative_to(run_root).parts[-1])] = read_metrics(path)[1]
+    metrics = {path.parent.name: read_metrics(path)[1]
+               for path in sorted(run_root.rglob("metrics.csv"))}
     if not metrics:
         raise SystemExit(f"{' '.join(command)} wrote no metrics.csv under {run_root}")
     return {"command": " ".join(command[1:]), "process_seconds": round(seconds, 2),
