@@ -32,6 +32,7 @@ import json
 import os
 import pathlib
 import shutil
+import signal
 import subprocess
 import sys
 import tarfile
@@ -262,8 +263,35 @@ def run_within(argv: list[str], budget_s: float,
                notice_s: float = STOP_NOTICE_S) -> tuple[str, int]:
     """Run `argv` for at most `budget_s` seconds: SIGTERM `notice_s` before the end
     (at most half the budget), SIGKILL at the end. Returns how it ended ("finished",
-    "asked to stop" or "killed") and its exit status."""
+    "asked to stop" or "killed") and its exit status.
+
+    A SIGTERM or SIGINT sent to this process is passed on to the child, which stops
+    with a checkpoint; then this process exits with 128 + the signal's number instead
+    of going on to another run. (Sent to the process group as well, the child gets it
+    twice at once and counts it once: tcrl_jax/stopping.py.)"""
     child = subprocess.Popen(argv, cwd=ROOT, env=CHILD_ENV)
+    forwarded: list[int] = []
+
+    def forward(signum: int, frame) -> None:
+        forwarded.append(signum)
+        child.send_signal(signum)
+
+    previous = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        how, status = _wait_within(child, budget_s, notice_s)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if forwarded:
+        name = signal.Signals(forwarded[0]).name
+        print(f"# {name}: passed on to the run, which ended with status {status}; resume "
+              "it by running this command again", flush=True)
+        raise SystemExit(128 + forwarded[0])
+    return how, status
+
+
+def _wait_within(child: subprocess.Popen, budget_s: float,
+                 notice_s: float) -> tuple[str, int]:
     notice = min(notice_s, budget_s / 2)
     try:
         return "finished", child.wait(timeout=max(budget_s - notice, 1))

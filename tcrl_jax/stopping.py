@@ -4,7 +4,10 @@ Within `requests()`, either signal only marks a stop as asked for: the stage's l
 finishes the compiled chunk in flight, logs its rows, writes a checkpoint of that step
 and raises `Stopped`, so that a stop loses no training instead of everything since the
 last periodic checkpoint (at `preset=fast`, up to 2M env steps per agent). A second
-signal of the same kind acts at once (its default: terminate, or KeyboardInterrupt).
+signal of the same kind acts at once (its default: terminate, or KeyboardInterrupt),
+unless it comes within `REPEAT_S` of the first: that is the same request delivered twice,
+once to the process group (Ctrl-C, `timeout`) and once forwarded by a parent that runs
+this one (experiments/pipeline_run.run_within), and is ignored.
 A signal that came where no loop looks (the last chunk, collecting D_auth, writing the
 report) stops the run once that stage has finished (tcrl_jax.train.run_stages).
 
@@ -18,11 +21,14 @@ import contextlib
 import signal
 import sys
 import threading
+import time
 
 from tcrl_jax import sharding
 
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
+REPEAT_S = 1.0  # a repeat sooner than this is the first signal delivered twice
 _asked: list[int] = []  # the signal numbers received within `requests()`
+_first_at: dict[int, float] = {}  # when each signal first asked (time.monotonic)
 
 
 class Stopped(Exception):
@@ -40,11 +46,20 @@ class Stopped(Exception):
 
 
 def _ask(signum: int, frame) -> None:
+    now = time.monotonic()
+    if signum in _first_at:
+        if now - _first_at[signum] < REPEAT_S:
+            return
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        signal.signal(signum, signal.SIG_DFL)
+        signal.raise_signal(signum)
+        return
+    _first_at[signum] = now
     _asked.append(signum)
     print(f"\n# {signal.Signals(signum).name}: stopping after the chunk in flight, with a "
-          "checkpoint; the same signal again stops at once", file=sys.stderr, flush=True)
-    signal.signal(signum, signal.SIG_DFL if signum == signal.SIGTERM
-                  else signal.default_int_handler)
+          f"checkpoint; the same signal again (after {REPEAT_S:g} s) stops at once",
+          file=sys.stderr, flush=True)
 
 
 @contextlib.contextmanager
@@ -56,6 +71,7 @@ def requests():
         return
     previous = {s: signal.getsignal(s) for s in SIGNALS}
     _asked.clear()
+    _first_at.clear()
     for s in SIGNALS:
         signal.signal(s, _ask)
     try:
@@ -64,6 +80,7 @@ def requests():
         for s, handler in previous.items():
             signal.signal(s, handler)
         _asked.clear()
+        _first_at.clear()
 
 
 def asked() -> int:

@@ -4,6 +4,8 @@ import csv
 import dataclasses
 import json
 import signal
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -159,16 +161,37 @@ def test_a_signal_stops_the_stage_with_a_checkpoint_of_the_step_it_reached(
     assert resumed["evaluations"] == through["evaluations"]
 
 
-def test_signal_handlers_ask_once_then_act_and_are_restored_after():
+def test_signal_handlers_ask_once_then_act_and_are_restored_after(monkeypatch):
     before = signal.getsignal(signal.SIGINT)
     with stopping.requests():
         assert stopping.asked() == 0
         signal.raise_signal(signal.SIGINT)
         assert stopping.asked() == signal.SIGINT
-        with pytest.raises(KeyboardInterrupt):  # a second Ctrl-C interrupts at once
+        # The same request delivered twice (to the group and forwarded by a parent):
+        # still one request to stop after the chunk.
+        signal.raise_signal(signal.SIGINT)
+        assert stopping.asked() == signal.SIGINT
+        monkeypatch.setattr(stopping, "REPEAT_S", 0.0)
+        with pytest.raises(KeyboardInterrupt):  # a later Ctrl-C interrupts at once
             signal.raise_signal(signal.SIGINT)
     assert signal.getsignal(signal.SIGINT) is before
     assert stopping.asked() == 0
+
+
+def test_a_second_sigterm_after_the_repeat_window_terminates_at_once():
+    program = ("import signal, time; from tcrl_jax import stopping\n"
+               "with stopping.requests():\n"
+               "    signal.raise_signal(signal.SIGTERM); signal.raise_signal(signal.SIGTERM)\n"
+               "    assert stopping.asked() == signal.SIGTERM\n"
+               "    print('a repeat at once: one request', flush=True)\n"
+               "    time.sleep(stopping.REPEAT_S + 0.1); signal.raise_signal(signal.SIGTERM)\n"
+               "    print('not terminated')\n")
+    ran = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True,
+                         timeout=60)
+    assert ran.returncode == -signal.SIGTERM, ran.stderr
+    assert "a repeat at once: one request" in ran.stdout
+    assert "not terminated" not in ran.stdout
+    assert ran.stderr.count("stopping after the chunk in flight") == 1
 
 
 @pytest.mark.parametrize("signal_in, stops_after", [("authorized", "authorized"),

@@ -5,6 +5,8 @@ import argparse
 import json
 import pathlib
 import shutil
+import signal
+import subprocess
 import sys
 import time
 
@@ -288,6 +290,32 @@ def test_a_run_is_asked_to_stop_before_its_budget_and_killed_at_its_end(child, h
     argv = [sys.executable, "-c", f"import signal, sys, time; {child}"]
     assert pipeline_run.run_within(argv, budget_s=4, notice_s=2) == (how, status)
     assert time.monotonic() - started < 10
+
+
+def test_a_sigterm_to_the_parent_reaches_the_run_and_stops_the_parent(tmp_path):
+    stopped, ready = tmp_path / "stopped", tmp_path / "ready"
+    child = ("import pathlib, signal, sys, time\n"
+             "def stop(*_):\n"
+             "    pathlib.Path(sys.argv[1]).write_text('checkpointed'); sys.exit(143)\n"
+             "signal.signal(signal.SIGTERM, stop)\n"
+             "pathlib.Path(sys.argv[2]).write_text('ready'); time.sleep(60)\n")
+    parent = ("import sys; sys.path.insert(0, 'experiments'); import pipeline_run\n"
+              f"pipeline_run.run_within([sys.executable, '-c', {child!r}, {str(stopped)!r}, "
+              f"{str(ready)!r}], budget_s=120)\n"
+              "print('went on to the next run')\n")
+    root = pathlib.Path(pipeline_run.__file__).resolve().parent.parent
+    # Its own session: the signal goes to the parent alone, as `kill <pid>` sends it.
+    process = subprocess.Popen([sys.executable, "-c", parent], cwd=root, text=True,
+                               stdout=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + 60
+    while not ready.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    process.send_signal(signal.SIGTERM)
+    out, _ = process.communicate(timeout=30)
+    assert process.returncode == 128 + signal.SIGTERM
+    assert stopped.read_text() == "checkpointed"
+    assert "passed on to the run, which ended with status 143" in out
+    assert "went on" not in out
 
 
 def test_the_stop_notice_reaches_each_train_call_and_must_be_positive(monkeypatch, tmp_path):
