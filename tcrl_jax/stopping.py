@@ -27,8 +27,9 @@ from tcrl_jax import sharding
 
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
 REPEAT_S = 1.0  # a repeat sooner than this is the first signal delivered twice
-_asked: list[int] = []  # the signal numbers received within `requests()`
-_first_at: dict[int, float] = {}  # when each signal first asked (time.monotonic)
+# The signals received within `requests()`, in order, each with when it first came
+# (time.monotonic).
+_asked: dict[int, float] = {}
 
 
 class Stopped(Exception):
@@ -47,16 +48,14 @@ class Stopped(Exception):
 
 def _ask(signum: int, frame) -> None:
     now = time.monotonic()
-    if signum in _first_at:
-        if now - _first_at[signum] < REPEAT_S:
-            return
-        if signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        signal.signal(signum, signal.SIG_DFL)
-        signal.raise_signal(signum)
+    if signum in _asked:
+        if now - _asked[signum] >= REPEAT_S:  # a second request: act at once
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            signal.signal(signum, signal.SIG_DFL)
+            signal.raise_signal(signum)
         return
-    _first_at[signum] = now
-    _asked.append(signum)
+    _asked[signum] = now
     print(f"\n# {signal.Signals(signum).name}: stopping after the chunk in flight, with a "
           f"checkpoint; the same signal again (after {REPEAT_S:g} s) stops at once",
           file=sys.stderr, flush=True)
@@ -71,7 +70,6 @@ def requests():
         return
     previous = {s: signal.getsignal(s) for s in SIGNALS}
     _asked.clear()
-    _first_at.clear()
     for s in SIGNALS:
         signal.signal(s, _ask)
     try:
@@ -80,10 +78,9 @@ def requests():
         for s, handler in previous.items():
             signal.signal(s, handler)
         _asked.clear()
-        _first_at.clear()
 
 
 def asked() -> int:
     """The signal that asked for a stop (0: none); process 0's in a multi-process job
     (a collective: every process must call it at the same point)."""
-    return sharding.agree(_asked[0] if _asked else 0)
+    return sharding.agree(next(iter(_asked), 0))
